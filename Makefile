@@ -1,0 +1,34 @@
+# One virtual environment in .venv; every target sets it up first, so a fresh clone needs only `make <target>`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup run demo test lint typecheck check bench experiments clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+## The main job: the controller against the emulator over Modbus TCP (lockstep), recorded to logs/.
+run: $(STAMP)
+	$(BIN)/python -m phplc.demo
+
+test: $(STAMP)
+	$(BIN)/pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check phplc plant_emulator tests bench
+	$(BIN)/ruff format --check phplc plant_emulator tests bench
+
+typecheck: $(STAMP)
+	$(BIN)/mypy phplc plant_emulator
+
+check: lint typecheck test
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,156 @@
+"""``phplc``: run the controller, check a config, replay logs, run the paper's experiments."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from .config import Config, ConfigError, load_config, parse_config
+
+
+def _load(path: str) -> tuple[Config, str]:
+    try:
+        cfg = load_config(path)
+    except ConfigError as exc:
+        for problem in exc.problems:
+            print(f"{exc.source}: {problem}", file=sys.stderr)
+        raise SystemExit(2) from exc
+    return cfg, Path(path).read_text(encoding="utf-8")
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    cfg, _ = _load(args.config)
+    print(summary(cfg))
+    return 0
+
+
+def summary(cfg: Config) -> str:
+    """A one-screen description of a valid config."""
+    lines = [f"plant {cfg.plant.name!r}: strategy {cfg.strategy.kind}, scan {cfg.scan.period_s} s ({cfg.scan.clock})"]
+    for d in cfg.devices:
+        n = sum(1 for t in cfg.tags if t.device == d.name)
+        lines.append(f"  device {d.name}: {d.host}:{d.port} unit {d.unit_id}, timeout {d.timeout_s} s, {n} tags")
+    b = cfg.bindings
+    for role in ("ph", "acid_flow", "base_flow", "acid_conductivity", "base_conductivity", "acid_valve", "base_valve"):
+        name = getattr(b, role)
+        if name is None:
+            continue
+        t = cfg.tag(name)
+        lines.append(
+            f"  {role:18} <- {t.name} ({t.device} {t.table} {t.address}, {t.type}/{t.word_order}, "
+            f"x{t.scale:g}+{t.offset:g} {t.units})"
+        )
+    sp = cfg.setpoint
+    lines.append(
+        f"  setpoint {sp.value} pH (limits {sp.min}–{sp.max}, {len(sp.schedule)} scheduled steps"
+        f"{', square wave' if sp.square else ''})"
+    )
+    al, bl = cfg.flow_loops.acid, cfg.flow_loops.base
+    lines.append(f"  flow PID acid Kp {al.kp} Ki {al.ki} Kd {al.kd}; base Kp {bl.kp} Ki {bl.ki} Kd {bl.kd}")
+    s = cfg.safety
+    lines.append(
+        f"  safety: FAILSAFE after {s.comm_loss_scans} bad scans -> valves {s.safe_acid_valve}/{s.safe_base_valve} %,"
+        f" AUTO after {s.recover_scans} good; pH alarms {s.ph_low_alarm}/{s.ph_high_alarm}"
+    )
+    lines.append(f"  feedforward {'on' if cfg.strategy.feedforward.enabled else 'off'}; logs -> {cfg.record.directory}")
+    return "\n".join(lines)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .logsetup import configure
+    from .scan import ConfigMismatch, status_line, tty
+    from .service import Service
+
+    cfg, text = _load(args.config)
+    if args.clock:
+        data = cfg.model_dump(mode="json")
+        data["scan"]["clock"] = args.clock
+        try:
+            cfg = parse_config(data, f"{args.config} (with --clock {args.clock})")
+        except ConfigError as exc:
+            for problem in exc.problems:
+                print(f"{exc.source}: {problem}", file=sys.stderr)
+            return 2
+    mirror = configure(cfg.logging.level)
+    service = Service(cfg, config_text=text, log_dir=Path(args.log_dir) if args.log_dir else None, mirror=mirror)
+    stop = service.stop_event
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        engine = service.start()
+    except ConfigMismatch as exc:
+        print(f"phplc: {exc}", file=sys.stderr)
+        service.stop()
+        return 2
+    if tty():
+        last = [0.0]
+
+        def show(rec: dict[str, Any]) -> None:
+            now = time.monotonic()
+            if now - last[0] >= 0.25:
+                last[0] = now
+                sys.stderr.write("\r" + status_line(rec) + "\x1b[K")
+                sys.stderr.flush()
+
+        engine.on_scan = show
+    worker_error: list[BaseException] = []
+
+    def work() -> None:
+        try:
+            service.run(args.duration)
+        except BaseException as exc:  # surfaced below after safe shutdown
+            worker_error.append(exc)
+
+    # The scan runs in a worker so that signals are handled promptly by the main thread.
+    worker = threading.Thread(target=work, name="scan")
+    worker.start()
+    while worker.is_alive():
+        worker.join(timeout=0.2)
+    result = service.stop()
+    if tty():
+        sys.stderr.write("\n")
+    if worker_error:
+        raise worker_error[0]
+    print(
+        f"phplc: {result.scans} scans, {result.stats.get('overruns', 0)} overruns, "
+        f"log {', '.join(str(p) for p in result.files) or 'off'}, dropped {result.dropped}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="phplc", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run the controller")
+    run.add_argument("--config", required=True)
+    run.add_argument("--clock", choices=["realtime", "lockstep"], help="override scan.clock")
+    run.add_argument("--duration", type=float, help="seconds of scan time (plant time in lockstep)")
+    run.add_argument("--log-dir", help="override record.directory")
+    run.set_defaults(func=cmd_run)
+
+    check = sub.add_parser("check-config", help="validate a config file (exit 2 on errors)")
+    check.add_argument("config")
+    check.set_defaults(func=cmd_check_config)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,478 @@
+"""phplc's configuration: one TOML file, validated by pydantic, with errors that name the key path.
+
+The file is data: devices, tags (where each value lives and how it is encoded and scaled), the bindings of tags to
+the strategy's roles, the control blocks' parameters (fuzzy sets and rules of the paper's Tables 3–5 as data, the
+PID tunings of Table 2), scan timing, safety, setpoint and recording. ``load_config`` returns a frozen model; the
+effective config is recorded in every MCAP log so a log describes itself and can be re-run bit for bit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .control.fuzzy import (
+    PAPER_INPUT,
+    PAPER_OUTPUT,
+    PAPER_RULES,
+    FuzzyRule,
+    FuzzyVariable,
+    MamdaniSISO,
+    MembershipFunction,
+)
+
+DType = Literal["int16", "uint16", "int32", "uint32", "float32"]
+WordOrder = Literal["big", "little"]
+TableName = Literal["input", "holding"]
+StrategyKind = Literal["hybrid", "fuzzy", "pid"]
+ClockKind = Literal["realtime", "lockstep"]
+
+#: Roles the strategy reads; ``ph`` and the two flows are required, the rest optional.
+INPUT_ROLES = (
+    "ph",
+    "acid_flow",
+    "base_flow",
+    "acid_conductivity",
+    "base_conductivity",
+    "acid_valve_position",
+    "base_valve_position",
+)
+OUTPUT_ROLES = ("acid_valve", "base_valve")
+REQUIRED_ROLES = ("ph", "acid_flow", "base_flow", "acid_valve", "base_valve")
+
+
+class Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PlantInfo(Model):
+    name: str = Field("pilot", min_length=1, description="plant name: log file prefix and log context")
+
+
+class Device(Model):
+    name: str = Field(min_length=1)
+    host: str = "127.0.0.1"
+    port: int = Field(502, ge=1, le=65535)
+    unit_id: int = Field(1, ge=0, le=255)
+    timeout_s: float = Field(0.25, gt=0, le=10, description="per-request timeout; no retries inside a scan")
+    reconnect_min_s: float = Field(0.5, gt=0, description="first reconnect back-off")
+    reconnect_max_s: float = Field(10.0, gt=0, description="longest reconnect back-off")
+    max_gap: int = Field(0, ge=0, le=16, description="unmapped registers a coalesced read may bridge")
+
+
+class Tag(Model):
+    """One process value: where it lives, how it is encoded and how raw becomes engineering units."""
+
+    name: str = Field(min_length=1)
+    device: str
+    table: TableName
+    address: int = Field(ge=0, le=65535)
+    type: DType = "float32"
+    word_order: WordOrder = "big"
+    scale: float = Field(1.0, description="engineering = raw × scale + offset (integer types)")
+    offset: float = 0.0
+    units: str = ""
+    valid_min: float | None = Field(None, description="below this the value has bad quality (out of range)")
+    valid_max: float | None = None
+    stale_scans: int = Field(0, ge=0, description="bad (stale) after this many scans of a bit-identical value; 0 off")
+
+    @property
+    def count(self) -> int:
+        return 2 if self.type in ("int32", "uint32", "float32") else 1
+
+    @field_validator("scale")
+    @classmethod
+    def _scale_nonzero(cls, v: float) -> float:
+        if v == 0 or not math.isfinite(v):
+            raise ValueError("scale must be finite and non-zero")
+        return v
+
+    @model_validator(mode="after")
+    def _range(self) -> Tag:
+        if self.valid_min is not None and self.valid_max is not None and self.valid_min >= self.valid_max:
+            raise ValueError(f"valid_min {self.valid_min} must be below valid_max {self.valid_max}")
+        return self
+
+
+class Bindings(Model):
+    """Which tag plays which role in the strategy."""
+
+    ph: str
+    acid_flow: str
+    base_flow: str
+    acid_valve: str
+    base_valve: str
+    acid_conductivity: str | None = None
+    base_conductivity: str | None = None
+    acid_valve_position: str | None = None
+    base_valve_position: str | None = None
+
+
+class LockstepSettings(Model):
+    """Lockstep: the scan advances the emulator through its step register (one period per scan)."""
+
+    device: str = Field(description="the emulator device")
+    step_tag: str = "step"
+    step_dt_tag: str = "step_dt"
+    set_step_dt: bool = Field(True, description="write our period into the emulator at start, then verify it")
+
+
+class ScanSettings(Model):
+    period_s: float = Field(0.1, ge=0.001, le=60, description="scan period")
+    clock: ClockKind = "realtime"
+    stats_interval_s: float = Field(10.0, gt=0, description="how often scan statistics are logged")
+    lockstep: LockstepSettings | None = None
+
+    @model_validator(mode="after")
+    def _lockstep_needs_settings(self) -> ScanSettings:
+        if self.clock == "lockstep" and self.lockstep is None:
+            raise ValueError("clock = 'lockstep' needs a [scan.lockstep] section naming the emulator device")
+        return self
+
+
+class MembershipConfig(Model):
+    name: str
+    kind: Literal["triangle", "trapezoid"]
+    params: list[float]
+
+
+class FuzzyVariableConfig(Model):
+    universe: tuple[float, float]
+    sets: list[MembershipConfig] = Field(min_length=1)
+
+
+def _variable_config(v: FuzzyVariable) -> FuzzyVariableConfig:
+    return FuzzyVariableConfig(
+        universe=v.universe,
+        sets=[MembershipConfig(name=s.name, kind=s.kind, params=list(s.params)) for s in v.sets],
+    )
+
+
+class FuzzyConfig(Model):
+    """Mamdani SISO on pH error; defaults are the paper's Tables 3–5."""
+
+    input: FuzzyVariableConfig = Field(default_factory=lambda: _variable_config(PAPER_INPUT))
+    output: FuzzyVariableConfig = Field(default_factory=lambda: _variable_config(PAPER_OUTPUT))
+    rules: list[tuple[str, str]] = Field(default_factory=lambda: [(r.if_set, r.then_set) for r in PAPER_RULES])
+    table_points: int = Field(2001, ge=11, le=200001, description="points of the precomputed lookup table")
+
+    def build(self) -> MamdaniSISO:
+        def var(name: str, c: FuzzyVariableConfig) -> FuzzyVariable:
+            sets = tuple(MembershipFunction(m.name, m.kind, tuple(m.params)) for m in c.sets)
+            return FuzzyVariable(name, c.universe, sets)
+
+        return MamdaniSISO(
+            var("ph_error", self.input), var("output", self.output), tuple(FuzzyRule(a, b) for a, b in self.rules)
+        )
+
+    @model_validator(mode="after")
+    def _valid(self) -> FuzzyConfig:
+        try:
+            self.build()
+        except ValueError as exc:
+            raise ValueError(f"fuzzy sets/rules: {exc}") from exc
+        return self
+
+
+class PidConfig(Model):
+    """Parallel PID; defaults are the paper's Ziegler–Nichols flow-loop tuning (Ku 18, Pu 33 s)."""
+
+    kp: float = Field(10.8, ge=0)
+    ki: float = Field(0.65, ge=0, description="1/s")
+    kd: float = Field(44.5, ge=0, description="s")
+    derivative_filter_n: float = Field(10.0, gt=0, description="derivative filter: time constant Td/N")
+    tracking_time_s: float | None = Field(None, gt=0, description="back-calculation Tt; default sqrt(Ti·Td)")
+    setpoint_weight_p: float = Field(1.0, ge=0, le=1)
+    setpoint_weight_d: float = Field(0.0, ge=0, le=1)
+    out_min: float = 0.0
+    out_max: float = 100.0
+    rate_limit_per_s: float | None = Field(None, gt=0, description="output rate limit, units/s")
+
+    @model_validator(mode="after")
+    def _limits(self) -> PidConfig:
+        if self.out_min >= self.out_max:
+            raise ValueError(f"out_min {self.out_min} must be below out_max {self.out_max}")
+        return self
+
+
+class FlowLoopsConfig(Model):
+    """The two PID flow loops (CV200/FT200 acid, CV210/FT210 base); PV and SP in % of the flow range."""
+
+    acid: PidConfig = PidConfig()
+    base: PidConfig = PidConfig()
+    acid_range: float = Field(1.0, gt=0, description="flow that is 100 % for the acid loop (tag units)")
+    base_range: float = Field(1.0, gt=0, description="flow that is 100 % for the base loop (tag units)")
+
+
+class HybridConfig(Model):
+    """How pH error becomes the base share of the total flow (see docs/strategy.md)."""
+
+    total_flow: float = Field(0.75, gt=0, description="acid + base flow setpoint sum (tag units, e.g. L/min)")
+    initial_base_share: float = Field(
+        2 / 3, gt=0, lt=1, description="base share at start and without feedforward: stoichiometric for C1 = C2"
+    )
+    share_min: float = Field(0.05, ge=0, lt=1)
+    share_max: float = Field(0.95, gt=0, le=1)
+    excess_per_share: float = Field(
+        0.156,
+        gt=0,
+        description="mol/L of excess base in the feed mix per unit of base share: C2 + 2·C1 (0.156 for 0.052 M)",
+    )
+    proportional_gain: float = Field(
+        6.0, ge=0, description="characterized proportional path: loop gain on the excess-base error (0: off)"
+    )
+    trim_rate: float = Field(
+        0.009, ge=0, description="fuzzy velocity trim: pH/s of correction demanded at a fuzzy output of 100"
+    )
+    trim_hold_flow_error: float = Field(
+        0.05,
+        gt=0,
+        description="hold the trim while a flow misses its setpoint by more than this share of its range "
+        "(the cascade's reset windup protection; hybrid and pid only)",
+    )
+    valve_open_acid_pct_per_flow: float = Field(
+        100.0, gt=0, description="fuzzy strategy: valve % per unit acid flow (nominal valve characteristic)"
+    )
+    valve_open_base_pct_per_flow: float = Field(100.0, gt=0, description="fuzzy strategy: same for base")
+
+    @model_validator(mode="after")
+    def _shares(self) -> HybridConfig:
+        if not self.share_min < self.initial_base_share < self.share_max:
+            raise ValueError("need share_min < initial_base_share < share_max")
+        return self
+
+
+class ConductivityCell(Model):
+    """Conductivity → concentration calibration: Kohlrausch's law κ = c·(Λ0 − K·√c), κ in mS/cm, c in mol/L."""
+
+    lambda0: float = Field(gt=0, description="limiting molar conductivity, S·cm²/mol (= mS/cm per mol/L)")
+    kohlrausch_k: float = Field(0.0, ge=0, description="Kohlrausch coefficient, S·cm²/mol per sqrt(mol/L)")
+
+
+class FeedforwardConfig(Model):
+    """Preset the base share at the stoichiometric ratio from measured feed concentrations; fuzzy trims it."""
+
+    enabled: bool = False
+    acid_cell: ConductivityCell = ConductivityCell(lambda0=859.6, kohlrausch_k=0.0)
+    base_cell: ConductivityCell = ConductivityCell(lambda0=248.7, kohlrausch_k=0.0)
+    filter_s: float = Field(5.0, gt=0, description="low-pass time constant of the concentration estimates")
+
+
+class PhPidConfig(PidConfig):
+    """The `pid` strategy's single pH PID: its output is the base share (0–1)."""
+
+    kp: float = Field(0.002, ge=0)
+    ki: float = Field(0.0001, ge=0)
+    kd: float = Field(0.0, ge=0)
+    out_min: float = 0.05
+    out_max: float = 0.95
+
+
+class StrategyConfig(Model):
+    kind: StrategyKind = "hybrid"
+    hybrid: HybridConfig = HybridConfig()
+    ph_pid: PhPidConfig = PhPidConfig()
+    feedforward: FeedforwardConfig = FeedforwardConfig()
+
+
+class SetpointStep(Model):
+    at_s: float = Field(ge=0)
+    ph: float
+
+
+class SquareWave(Model):
+    low: float
+    high: float
+    period_s: float = Field(gt=0)
+    start_s: float = Field(0.0, ge=0)
+
+
+class SetpointConfig(Model):
+    value: float = 7.0
+    min: float = Field(2.0, ge=0, le=14)
+    max: float = Field(12.0, ge=0, le=14)
+    rate_limit_per_s: float | None = Field(None, gt=0, description="pH units per second; None: steps")
+    schedule: list[SetpointStep] = Field(default_factory=list, description="(time, pH) steps from start")
+    square: SquareWave | None = None
+
+    @model_validator(mode="after")
+    def _limits(self) -> SetpointConfig:
+        if self.min >= self.max:
+            raise ValueError(f"min {self.min} must be below max {self.max}")
+        return self
+
+
+class SafetyConfig(Model):
+    comm_loss_scans: int = Field(5, ge=1, description="consecutive bad scans before FAILSAFE")
+    recover_scans: int = Field(10, ge=1, description="consecutive good scans before returning to AUTO")
+    safe_acid_valve: float = Field(0.0, ge=0, le=100, description="% valve in FAILSAFE")
+    safe_base_valve: float = Field(0.0, ge=0, le=100)
+    ph_high_alarm: float = Field(9.0, ge=0, le=14)
+    ph_low_alarm: float = Field(5.0, ge=0, le=14)
+    alarm_deadband: float = Field(0.2, ge=0, le=2)
+    valve_discrepancy_pct: float = Field(10.0, gt=0, description="command vs position feedback alarm threshold")
+    valve_discrepancy_s: float = Field(30.0, gt=0, description="... sustained this long")
+
+    @model_validator(mode="after")
+    def _alarms(self) -> SafetyConfig:
+        if self.ph_low_alarm >= self.ph_high_alarm:
+            raise ValueError(f"ph_low_alarm {self.ph_low_alarm} must be below ph_high_alarm {self.ph_high_alarm}")
+        return self
+
+
+class RecordConfig(Model):
+    directory: str = "logs"
+    enabled: bool = True
+    flush_interval_s: float = Field(1.0, gt=0, le=60)
+    rotate_mb: float = Field(256.0, gt=0)
+    rotate_hours: float = Field(1.0, gt=0)
+
+
+class LoggingConfig(Model):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+class Config(Model):
+    plant: PlantInfo = PlantInfo()
+    devices: Annotated[list[Device], Field(min_length=1)]
+    tags: Annotated[list[Tag], Field(min_length=1)]
+    bindings: Bindings
+    scan: ScanSettings = ScanSettings()
+    strategy: StrategyConfig = StrategyConfig()
+    fuzzy: FuzzyConfig = FuzzyConfig()
+    flow_loops: FlowLoopsConfig = FlowLoopsConfig()
+    setpoint: SetpointConfig = SetpointConfig()
+    safety: SafetyConfig = SafetyConfig()
+    record: RecordConfig = RecordConfig()
+    logging: LoggingConfig = LoggingConfig()
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> Config:
+        problems: list[str] = []
+        devices = [d.name for d in self.devices]
+        if len(set(devices)) != len(devices):
+            problems.append("devices: duplicate device names")
+        names = [t.name for t in self.tags]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            problems.append(f"tags: duplicate tag names {dup}")
+        for i, tag in enumerate(self.tags):
+            if tag.device not in devices:
+                problems.append(f"tags.{i}.device: unknown device {tag.device!r} (known: {devices})")
+        problems += _overlaps(self.tags)
+        by_name = {t.name: t for t in self.tags}
+        for role in (*INPUT_ROLES, *OUTPUT_ROLES):
+            tag_name = getattr(self.bindings, role)
+            if tag_name is None:
+                continue
+            if tag_name not in by_name:
+                problems.append(f"bindings.{role}: unknown tag {tag_name!r}")
+            elif role in OUTPUT_ROLES and by_name[tag_name].table != "holding":
+                problems.append(f"bindings.{role}: tag {tag_name!r} is in the input table; outputs need holding")
+        if self.strategy.feedforward.enabled and (
+            self.bindings.acid_conductivity is None or self.bindings.base_conductivity is None
+        ):
+            problems.append("strategy.feedforward.enabled: needs bindings.acid_conductivity and base_conductivity")
+        ls = self.scan.lockstep
+        if ls is not None:
+            if ls.device not in devices:
+                problems.append(f"scan.lockstep.device: unknown device {ls.device!r}")
+            for key in ("step_tag", "step_dt_tag"):
+                tname = getattr(ls, key)
+                if tname not in by_name:
+                    problems.append(f"scan.lockstep.{key}: unknown tag {tname!r}")
+                elif by_name[tname].table != "holding" or by_name[tname].device != ls.device:
+                    problems.append(f"scan.lockstep.{key}: {tname!r} must be a holding register on {ls.device!r}")
+        sp = self.setpoint
+        for i, step in enumerate(sp.schedule):
+            if not sp.min <= step.ph <= sp.max:
+                problems.append(f"setpoint.schedule.{i}.ph: {step.ph} outside setpoint limits {sp.min}–{sp.max}")
+        if sp.square is not None:
+            for key in ("low", "high"):
+                v = getattr(sp.square, key)
+                if not sp.min <= v <= sp.max:
+                    problems.append(f"setpoint.square.{key}: {v} outside setpoint limits {sp.min}–{sp.max}")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    def tag(self, name: str) -> Tag:
+        for t in self.tags:
+            if t.name == name:
+                return t
+        raise KeyError(name)
+
+    def device(self, name: str) -> Device:
+        for d in self.devices:
+            if d.name == name:
+                return d
+        raise KeyError(name)
+
+    def canonical_json(self) -> str:
+        """The effective config as canonical JSON: recorded in logs and hashed."""
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+    def sha256(self) -> str:
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+
+def _overlaps(tags: list[Tag]) -> list[str]:
+    owner: dict[tuple[str, str, int], str] = {}
+    problems = []
+    for i, tag in enumerate(tags):
+        for a in range(tag.address, tag.address + tag.count):
+            key = (tag.device, tag.table, a)
+            if key in owner:
+                problems.append(
+                    f"tags.{i}.address: {tag.name!r} overlaps {owner[key]!r} at {tag.device}/{tag.table}/{a}"
+                )
+                break
+            owner[key] = tag.name
+    return problems
+
+
+class ConfigError(Exception):
+    """An invalid config file: one ``source: key.path: reason`` line per problem."""
+
+    def __init__(self, source: str, problems: list[str]) -> None:
+        self.source = source
+        self.problems = problems
+        super().__init__("\n".join(f"{source}: {p}" for p in problems))
+
+
+def _format(exc: ValidationError) -> list[str]:
+    out = []
+    for err in exc.errors():
+        path = ".".join(str(p) for p in err["loc"])
+        msg = str(err["msg"]).removeprefix("Value error, ")
+        if not path:  # model-level cross checks: one line per problem, each carrying its own path
+            out += [m.strip() for m in msg.split("; ")]
+        else:
+            out.append(f"{path}: {msg}")
+    return out
+
+
+def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(source, _format(exc)) from exc
+
+
+def load_config(path: Path | str) -> Config:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(path), [f"cannot read: {exc.strerror}"]) from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), [f"TOML syntax: {exc}"]) from exc
+    return parse_config(data, str(path))

@@ -1,0 +1,272 @@
+"""Control strategies: how pH error becomes valve commands. Pure function blocks, one ``step`` per scan.
+
+``hybrid`` (the paper): fuzzy on pH error → base share of the total flow (velocity form) → flow setpoints → two PID
+flow loops → CV200/CV210. ``fuzzy``: the same share drives the valves directly (no flow loops; the paper's
+experiment-3 baseline). ``pid``: one PID on pH sets the base share; the flow loops as in ``hybrid``.
+
+The velocity form and its titration-gain schedule are explained in docs/strategy.md: the fuzzy output is a *rate*,
+so the share stops moving only at zero error (the zero steady-state offset of the paper's Table 3 note), and that
+rate is scaled by the local inverse slope of a strong acid–base titration curve so the loop gain stays about the same
+from pH 3 to pH 11, where the process gain varies by four orders of magnitude.
+
+A bad (NaN) input never enters a block: the strategy holds its state and outputs, and the safety block downstream
+decides when holding becomes FAILSAFE. When safety overrode last scan's outputs, ``step`` is told what the valves
+actually received, and the PIDs track it so that handing back is bumpless.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..config import ConductivityCell, Config, FeedforwardConfig, HybridConfig, PidConfig
+from .fuzzy import FuzzyBlock
+from .pid import Pid, PidOutput
+
+LN10 = math.log(10.0)
+NAN = math.nan
+
+
+@dataclass(frozen=True, slots=True)
+class ProcessInputs:
+    """Engineering values of the strategy's inputs; NaN marks a value with bad quality."""
+
+    ph: float
+    acid_flow: float
+    base_flow: float
+    acid_conductivity: float = NAN
+    base_conductivity: float = NAN
+
+
+@dataclass(frozen=True, slots=True)
+class StrategyOutput:
+    acid_valve: float
+    base_valve: float
+    fuzzy_output: float
+    base_share: float
+    feedforward_share: float
+    acid_flow_sp: float
+    base_flow_sp: float
+    acid_pid: PidOutput | None
+    base_pid: PidOutput | None
+    ph_pid: PidOutput | None
+    acid_conc_est: float
+    base_conc_est: float
+    holding: bool  # an input the strategy needs was bad: outputs held
+
+
+def make_pid(cfg: PidConfig, initial_output: float = 0.0) -> Pid:
+    return Pid(
+        cfg.kp,
+        cfg.ki,
+        cfg.kd,
+        setpoint_weight=cfg.setpoint_weight_p,
+        derivative_setpoint_weight=cfg.setpoint_weight_d,
+        filter_n=cfg.derivative_filter_n,
+        tracking_time=cfg.tracking_time_s,
+        output_limits=(cfg.out_min, cfg.out_max),
+        rate_limit=cfg.rate_limit_per_s,
+        initial_output=initial_output,
+    )
+
+
+def excess_base(ph: float) -> float:
+    """The titration characterizer: excess strong base [OH⁻] − [H⁺] (mol/L) of a solution at ``ph``.
+
+    For a strong acid–strong base mix it is linear in the reagent ratio, which makes the loop linear where the pH
+    scale is not; near pH 7 sulfate's weak-base reaction adds a small error that the fuzzy trim removes.
+    """
+    return 10.0 ** (ph - 14.0) - 10.0 ** (-ph)
+
+
+def titration_slope(ph: float, excess_per_share: float) -> float:
+    """Base share change per pH unit at ``ph`` on the strong acid–base titration curve: d(share)/d(pH)."""
+    return LN10 * (10.0 ** (ph - 14.0) + 10.0 ** (-ph)) / excess_per_share
+
+
+def kohlrausch_concentration(cell: ConductivityCell, kappa: float) -> float:
+    """Invert κ = c·(Λ0 − K·√c) for c (mol/L) by Newton's method on √c; NaN if κ is not usable."""
+    if not (math.isfinite(kappa) and kappa >= 0.0):
+        return NAN
+    if cell.kohlrausch_k == 0.0:
+        return kappa / cell.lambda0
+    s = math.sqrt(kappa / cell.lambda0)  # √c from the dilute limit
+    for _ in range(30):
+        f = s * s * (cell.lambda0 - cell.kohlrausch_k * s) - kappa
+        df = 2.0 * s * cell.lambda0 - 3.0 * cell.kohlrausch_k * s * s
+        if df <= 0.0:
+            return NAN
+        step = f / df
+        s -= step
+        if abs(step) <= 1e-15 * max(s, 1e-300):
+            break
+    return s * s
+
+
+class Feedforward:
+    """Estimates feed concentrations from the tank conductivities and the stoichiometric base share."""
+
+    __slots__ = ("_acid", "_base", "cfg")
+
+    def __init__(self, cfg: FeedforwardConfig) -> None:
+        self.cfg = cfg
+        self._acid = NAN
+        self._base = NAN
+
+    def step(self, acid_kappa: float, base_kappa: float, dt: float) -> tuple[float, float, float]:
+        """(acid conc, base conc, stoichiometric base share); NaN share if either estimate is unavailable."""
+        k = 1.0 - math.exp(-dt / self.cfg.filter_s)
+        c1 = kohlrausch_concentration(self.cfg.acid_cell, acid_kappa)
+        c2 = kohlrausch_concentration(self.cfg.base_cell, base_kappa)
+        if math.isfinite(c1):
+            self._acid = c1 if math.isnan(self._acid) else self._acid + k * (c1 - self._acid)
+        if math.isfinite(c2):
+            self._base = c2 if math.isnan(self._base) else self._base + k * (c2 - self._base)
+        c1, c2 = self._acid, self._base
+        if not (math.isfinite(c1) and math.isfinite(c2)) or c1 + c2 <= 0.0 or 2.0 * c1 + c2 <= 0.0:
+            return c1, c2, NAN
+        # H2SO4 is diprotic: stoichiometry F2·C2 = 2·F1·C1 with F1 + F2 fixed.
+        return c1, c2, 2.0 * c1 / (2.0 * c1 + c2)
+
+
+class ShareLoop:
+    """pH error → base share: characterized proportional path plus the fuzzy velocity trim.
+
+    share = base + trim + (K·(x_sp − x) + x_sp)/E, with x = excess_base(pH), E = excess base per unit share;
+    d(trim)/dt = trim_rate·(u/100)·g, u the fuzzy output on the pH error e and g the titration curve's secant
+    slope between pH and setpoint, (x_sp − x)/(E·e) — the local slope at the setpoint when e → 0. The secant
+    makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape.
+    """
+
+    __slots__ = ("cfg", "trim")
+
+    def __init__(self, cfg: HybridConfig) -> None:
+        self.cfg = cfg
+        self.trim = 0.0
+
+    def step(
+        self, u: float, ph: float, setpoint: float, base: float, excess_per_share: float, dt: float, hold: bool
+    ) -> float:
+        """``hold``: the flows do not follow their setpoints (start-up, saturation): do not integrate."""
+        cfg = self.cfg
+        x_sp = excess_base(setpoint)
+        p = (cfg.proportional_gain * (x_sp - excess_base(ph)) + x_sp) / excess_per_share
+        e = setpoint - ph
+        x = excess_base(ph)
+        if abs(e) > 1e-6:
+            g = (x_sp - x) / (excess_per_share * e)
+        else:
+            g = titration_slope(setpoint, excess_per_share)
+        trim = self.trim if hold else self.trim + cfg.trim_rate * (u / 100.0) * g * dt
+        # Anti-windup: the trim may not hold the share beyond its limits.
+        trim = min(max(trim, cfg.share_min - base - p), cfg.share_max - base - p)
+        self.trim = trim
+        return min(max(base + trim + p, cfg.share_min), cfg.share_max)
+
+
+class Strategy:
+    """All three strategies share the blocks; ``kind`` chooses the wiring."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.kind = cfg.strategy.kind
+        self.hybrid = cfg.strategy.hybrid
+        loops = cfg.flow_loops
+        self.acid_range = loops.acid_range
+        self.base_range = loops.base_range
+        self.fuzzy = FuzzyBlock.from_controller(cfg.fuzzy.build(), cfg.fuzzy.table_points)
+        s0 = self.hybrid.initial_base_share
+        f_tot = self.hybrid.total_flow
+        self.acid_pid = make_pid(loops.acid, 100.0 * (1 - s0) * f_tot / self.acid_range)
+        self.base_pid = make_pid(loops.base, 100.0 * s0 * f_tot / self.base_range)
+        self.ph_pid = make_pid(cfg.strategy.ph_pid, s0)
+        self.loop = ShareLoop(self.hybrid)
+        self.ff = Feedforward(cfg.strategy.feedforward) if cfg.strategy.feedforward.enabled else None
+        self._share = s0
+        self._ff_share = NAN
+        self._valves = (self.acid_pid.last_output, self.base_pid.last_output)
+
+    def _flows_off_setpoint(self, x: ProcessInputs) -> bool:
+        """Whether last scan's flow setpoints are not being met (so the outer loop must not integrate)."""
+        if self.kind == "fuzzy":
+            return False
+        tol = self.hybrid.trim_hold_flow_error
+        f_tot = self.hybrid.total_flow
+        acid_sp, base_sp = (1.0 - self._share) * f_tot, self._share * f_tot
+        return not (
+            abs(x.acid_flow - acid_sp) <= tol * self.acid_range and abs(x.base_flow - base_sp) <= tol * self.base_range
+        )
+
+    def step(
+        self, x: ProcessInputs, setpoint: float, dt: float, applied: tuple[float, float] | None = None
+    ) -> StrategyOutput:
+        """One scan. ``applied``: the valve commands actually written last scan, if safety overrode them."""
+        h = self.hybrid
+        if applied is not None:
+            self.acid_pid.track(applied[0])
+            self.base_pid.track(applied[1])
+            self._valves = applied
+        c1 = c2 = NAN
+        if self.ff is not None:
+            c1, c2, ff_share = self.ff.step(x.acid_conductivity, x.base_conductivity, dt)
+            if math.isfinite(ff_share):
+                self._ff_share = min(max(ff_share, h.share_min), h.share_max)
+        base = self._ff_share if math.isfinite(self._ff_share) else h.initial_base_share
+        excess_per_share = h.excess_per_share
+        if self.ff is not None and math.isfinite(c1) and math.isfinite(c2) and c2 + 2.0 * c1 > 0.0:
+            excess_per_share = c2 + 2.0 * c1
+
+        u = NAN
+        ph_out: PidOutput | None = None
+        holding = not math.isfinite(x.ph)
+        if not holding:
+            if self.kind == "pid":
+                ph_out = self.ph_pid.step(setpoint, x.ph, dt)
+                self._share = ph_out.output
+            else:
+                u = self.fuzzy.step(setpoint - x.ph).output
+                self._share = self.loop.step(
+                    u, x.ph, setpoint, base, excess_per_share, dt, self._flows_off_setpoint(x)
+                )
+        share = self._share
+        f_tot = h.total_flow
+        acid_sp, base_sp = (1.0 - share) * f_tot, share * f_tot
+
+        acid_out = base_out = None
+        if self.kind == "fuzzy":
+            acid_valve = min(max(acid_sp * h.valve_open_acid_pct_per_flow, 0.0), 100.0)
+            base_valve = min(max(base_sp * h.valve_open_base_pct_per_flow, 0.0), 100.0)
+            if holding:
+                acid_valve, base_valve = self._valves
+            acid_sp = base_sp = NAN
+        else:
+            acid_valve, base_valve = self._valves
+            if math.isfinite(x.acid_flow):
+                acid_out = self.acid_pid.step(
+                    100.0 * acid_sp / self.acid_range, 100.0 * x.acid_flow / self.acid_range, dt
+                )
+                acid_valve = acid_out.output
+            else:
+                holding = True
+            if math.isfinite(x.base_flow):
+                base_out = self.base_pid.step(
+                    100.0 * base_sp / self.base_range, 100.0 * x.base_flow / self.base_range, dt
+                )
+                base_valve = base_out.output
+            else:
+                holding = True
+        self._valves = (acid_valve, base_valve)
+        return StrategyOutput(
+            acid_valve=acid_valve,
+            base_valve=base_valve,
+            fuzzy_output=u,
+            base_share=share,
+            feedforward_share=self._ff_share,
+            acid_flow_sp=acid_sp,
+            base_flow_sp=base_sp,
+            acid_pid=acid_out,
+            base_pid=base_out,
+            ph_pid=ph_out,
+            acid_conc_est=c1,
+            base_conc_est=c2,
+            holding=holding,
+        )

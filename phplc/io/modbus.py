@@ -1,0 +1,215 @@
+"""Modbus TCP links: short timeouts, no retries inside a scan, reconnection with back-off off the critical path.
+
+Each device has one pymodbus synchronous client. The scan thread only ever issues requests on a link that is up; a
+link that fails (timeout, closed socket, garbled answer) is closed at once and handed to its reconnect thread, which
+retries with exponential back-off while the scan goes on reporting COMM_ERROR for that device's tags.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import structlog
+from pymodbus.client import ModbusTcpClient
+from pymodbus.exceptions import ModbusException
+
+from ..config import Config, Device, Tag
+from .tags import BAD_COMM, Block, Quality, StaleDetector, TagValue, bad_block, coalesce, decode_block, write_blocks
+
+logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # pymodbus logs every failed connect; we log our own
+
+
+@dataclass
+class LinkStats:
+    requests: int = 0
+    failures: int = 0
+    timeouts: int = 0
+    exceptions: int = 0
+    reconnects: int = 0
+    last_error: str = ""
+
+
+class DeviceLink:
+    """One Modbus TCP device."""
+
+    def __init__(self, device: Device) -> None:
+        self.device = device
+        self.client = ModbusTcpClient(
+            device.host, port=device.port, timeout=device.timeout_s, retries=0, reconnect_delay=0
+        )
+        self.stats = LinkStats()
+        self.log = structlog.get_logger("phplc.io").bind(device=device.name)
+        self._up = threading.Event()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._reconnect_loop, name=f"reconnect-{device.name}", daemon=True)
+
+    @property
+    def up(self) -> bool:
+        return self._up.is_set()
+
+    def start(self, wait_s: float = 0.0) -> bool:
+        """Start the reconnect thread; optionally wait up to ``wait_s`` for the first connection."""
+        self._thread.start()
+        self._wake.set()
+        if wait_s > 0:
+            self._up.wait(wait_s)
+        return self.up
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        self._up.clear()
+        self.client.close()
+
+    def _reconnect_loop(self) -> None:
+        delay = self.device.reconnect_min_s
+        first = True
+        while not self._stop.is_set():
+            self._wake.wait()
+            if self._stop.is_set():
+                return
+            if self._up.is_set():
+                self._wake.clear()
+                continue
+            if self.client.connect():
+                self._up.set()
+                self._wake.clear()
+                if not first:
+                    self.stats.reconnects += 1
+                self.log.info("device_connected", host=self.device.host, port=self.device.port)
+                delay = self.device.reconnect_min_s
+                first = False
+                continue
+            first = False
+            self._stop.wait(delay)
+            delay = min(delay * 2, self.device.reconnect_max_s)
+
+    def _fail(self, why: str, quality: Quality) -> Quality:
+        self.stats.failures += 1
+        self.stats.last_error = why
+        if quality is Quality.EXCEPTION:
+            self.stats.exceptions += 1
+            return quality  # the device answered: the link is fine
+        if quality is Quality.TIMEOUT:
+            self.stats.timeouts += 1
+        # A late answer would confuse the next transaction: drop the connection and reconnect off the scan.
+        self._up.clear()
+        self.client.close()
+        self._wake.set()
+        self.log.warning("device_link_down", reason=why)
+        return quality
+
+    def read(self, table: str, address: int, count: int) -> list[int] | Quality:
+        if not self._up.is_set():
+            return Quality.COMM_ERROR
+        self.stats.requests += 1
+        try:
+            if table == "input":
+                rr = self.client.read_input_registers(address, count=count, device_id=self.device.unit_id)
+            else:
+                rr = self.client.read_holding_registers(address, count=count, device_id=self.device.unit_id)
+        except ModbusException as exc:
+            return self._fail(str(exc), _classify(exc))
+        except OSError as exc:
+            return self._fail(str(exc), Quality.COMM_ERROR)
+        if rr.isError():
+            return self._fail(f"exception response {rr} reading {table} {address}+{count}", Quality.EXCEPTION)
+        regs = list(rr.registers)
+        if len(regs) != count:
+            return self._fail(f"short answer: {len(regs)} of {count} registers", Quality.COMM_ERROR)
+        return regs
+
+    def write(self, address: int, registers: Sequence[int]) -> Quality:
+        if not self._up.is_set():
+            return Quality.COMM_ERROR
+        self.stats.requests += 1
+        try:
+            rr = self.client.write_registers(address, list(registers), device_id=self.device.unit_id)
+        except ModbusException as exc:
+            return self._fail(str(exc), _classify(exc))
+        except OSError as exc:
+            return self._fail(str(exc), Quality.COMM_ERROR)
+        if rr.isError():
+            return self._fail(f"exception response {rr} writing {address}+{len(registers)}", Quality.EXCEPTION)
+        return Quality.GOOD
+
+
+def _classify(exc: ModbusException) -> Quality:
+    text = str(exc).lower()
+    return Quality.TIMEOUT if ("no response" in text or "timeout" in text) else Quality.COMM_ERROR
+
+
+@dataclass
+class ReadResult:
+    values: dict[str, TagValue]
+    comm_ok: bool  # every device answered every request
+    failures: list[str] = field(default_factory=list)
+
+
+class TagIO:
+    """Reads every input tag each scan in as few requests as possible; writes outputs the same way."""
+
+    def __init__(self, cfg: Config, read_tags: Iterable[Tag]) -> None:
+        self.tags = {t.name: t for t in cfg.tags}
+        self.links = {d.name: DeviceLink(d) for d in cfg.devices}
+        self.read_blocks: list[Block] = []
+        for dev in cfg.devices:
+            mine = [t for t in read_tags if t.device == dev.name]
+            self.read_blocks += coalesce(mine, max_gap=dev.max_gap)
+        self.stale = StaleDetector(read_tags)
+
+    def start(self, wait_s: float = 0.0) -> bool:
+        deadline = time.monotonic() + wait_s
+        for link in self.links.values():
+            link.start()
+        ok = True
+        for link in self.links.values():
+            ok = link._up.wait(max(0.0, deadline - time.monotonic())) and ok
+        return ok
+
+    def close(self) -> None:
+        for link in self.links.values():
+            link.close()
+
+    def read_all(self) -> ReadResult:
+        values: dict[str, TagValue] = {}
+        failures: list[str] = []
+        for block in self.read_blocks:
+            link = self.links[block.device]
+            regs = link.read(block.table, block.start, block.count)
+            if isinstance(regs, Quality):
+                values.update(bad_block(block, regs))
+                failures.append(f"{block.device}/{block.table}/{block.start}+{block.count}: {regs.value}")
+            else:
+                values.update(decode_block(block, regs))
+        self.stale.apply(values)
+        return ReadResult(values, not failures, failures)
+
+    def write(self, outputs: Mapping[str, float]) -> list[str]:
+        """Write output values (engineering units); returns the failures (empty when all went through)."""
+        failures = []
+        for block, regs in write_blocks(self.tags, outputs):
+            q = self.links[block.device].write(block.start, regs)
+            if q is not Quality.GOOD:
+                failures.append(f"{block.device}/{block.table}/{block.start}+{block.count}: {q.value}")
+        return failures
+
+    def read_tag(self, name: str) -> float:
+        """One-off read of a single tag (start-up checks); NaN on failure."""
+        tag = self.tags[name]
+        block = coalesce([tag])[0]
+        regs = self.links[tag.device].read(block.table, block.start, block.count)
+        if isinstance(regs, Quality):
+            return math.nan
+        return decode_block(block, regs)[tag.name].value
+
+
+__all__ = ["BAD_COMM", "DeviceLink", "ReadResult", "TagIO"]

@@ -1,0 +1,188 @@
+"""Tags: decoding, scaling and quality of input values; encoding of outputs; request coalescing.
+
+Pure functions and small frozen plans, no sockets: the Modbus link executes the plans. Decoding uses ``struct``
+directly (one call per tag) rather than pymodbus's converters: it is on the scan's hot path, and the emulator encodes
+with pymodbus, so the two implementations check each other over TCP.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+
+from ..config import Tag
+
+#: Modbus allows at most 125 registers in one read and 123 in one write (FC3/FC4, FC16).
+MAX_READ_REGISTERS = 125
+MAX_WRITE_REGISTERS = 123
+
+_FORMATS = {"int16": ">h", "uint16": ">H", "int32": ">i", "uint32": ">I", "float32": ">f"}
+_RAW_RANGE = {
+    "int16": (-(2**15), 2**15 - 1),
+    "uint16": (0, 2**16 - 1),
+    "int32": (-(2**31), 2**31 - 1),
+    "uint32": (0, 2**32 - 1),
+}
+
+
+class Quality(StrEnum):
+    """Why a value may or may not be used. Anything but GOOD is bad quality."""
+
+    GOOD = "good"
+    COMM_ERROR = "comm_error"
+    TIMEOUT = "timeout"
+    EXCEPTION = "exception"  # the device answered with a Modbus exception
+    NOT_FINITE = "not_finite"
+    OUT_OF_RANGE = "out_of_range"
+    STALE = "stale"
+
+
+@dataclass(frozen=True, slots=True)
+class TagValue:
+    """One input tag after a scan's read: engineering value, quality, and the raw registers for the log."""
+
+    value: float
+    quality: Quality
+    raw: tuple[int, ...]
+
+    @property
+    def good(self) -> bool:
+        return self.quality is Quality.GOOD
+
+
+BAD_COMM = TagValue(math.nan, Quality.COMM_ERROR, ())
+
+
+def raw_to_engineering(tag: Tag, registers: Sequence[int]) -> float:
+    """Registers (already in the tag's word order) → engineering units."""
+    if tag.count == 2:
+        hi, lo = (registers[0], registers[1]) if tag.word_order == "big" else (registers[1], registers[0])
+        data = struct.pack(">HH", hi, lo)
+    else:
+        data = struct.pack(">H", registers[0])
+    raw: float = struct.unpack(_FORMATS[tag.type], data)[0]
+    if tag.type == "float32":
+        return raw
+    return raw * tag.scale + tag.offset
+
+
+def engineering_to_raw(tag: Tag, value: float) -> list[int]:
+    """Engineering units → registers. Refuses what must never reach a valve: NaN, ±inf, values off the raw range."""
+    if not math.isfinite(value):
+        raise ValueError(f"tag {tag.name}: refusing to write non-finite value {value!r}")
+    if tag.type == "float32":
+        data = struct.pack(">f", value)
+    else:
+        raw = round((value - tag.offset) / tag.scale)
+        lo, hi = _RAW_RANGE[tag.type]
+        if not lo <= raw <= hi:
+            raise ValueError(f"tag {tag.name}: {value} {tag.units} is raw {raw}, outside {tag.type} {lo}..{hi}")
+        data = struct.pack(_FORMATS[tag.type], raw)
+    if len(data) == 2:
+        return [int.from_bytes(data, "big")]
+    hi_w, lo_w = int.from_bytes(data[:2], "big"), int.from_bytes(data[2:], "big")
+    return [hi_w, lo_w] if tag.word_order == "big" else [lo_w, hi_w]
+
+
+def assess(tag: Tag, value: float) -> Quality:
+    """Quality of a freshly decoded value (staleness is judged over scans by the reader)."""
+    if not math.isfinite(value):
+        return Quality.NOT_FINITE
+    if (tag.valid_min is not None and value < tag.valid_min) or (tag.valid_max is not None and value > tag.valid_max):
+        return Quality.OUT_OF_RANGE
+    return Quality.GOOD
+
+
+@dataclass(frozen=True, slots=True)
+class Block:
+    """One read or write request: a contiguous register range of one device and table, and the tags in it."""
+
+    device: str
+    table: str
+    start: int
+    count: int
+    tags: tuple[tuple[Tag, int], ...]  # (tag, offset of its first register within the block)
+
+
+def coalesce(tags: Iterable[Tag], *, limit: int = MAX_READ_REGISTERS, max_gap: int = 0) -> list[Block]:
+    """Group tags into as few contiguous requests as possible, per device and table.
+
+    Only registers that belong to tags are read unless ``max_gap`` allows bridging a gap: many devices answer a read
+    over an unmapped address with an exception, so bridging is opt-in per device.
+    """
+    groups: dict[tuple[str, str], list[Tag]] = {}
+    for tag in tags:
+        groups.setdefault((tag.device, tag.table), []).append(tag)
+    blocks: list[Block] = []
+    for (device, table), members in sorted(groups.items()):
+        members.sort(key=lambda t: t.address)
+        current: list[Tag] = []
+        start = end = 0
+        for tag in members:
+            if current and tag.address - end <= max_gap and tag.address + tag.count - start <= limit:
+                current.append(tag)
+                end = max(end, tag.address + tag.count)
+                continue
+            if current:
+                blocks.append(_block(device, table, start, end, current))
+            current, start, end = [tag], tag.address, tag.address + tag.count
+        if current:
+            blocks.append(_block(device, table, start, end, current))
+    return blocks
+
+
+def _block(device: str, table: str, start: int, end: int, tags: list[Tag]) -> Block:
+    return Block(device, table, start, end - start, tuple((t, t.address - start) for t in tags))
+
+
+def decode_block(block: Block, registers: Sequence[int]) -> dict[str, TagValue]:
+    """Decode every tag of a block that was read successfully."""
+    out: dict[str, TagValue] = {}
+    for tag, off in block.tags:
+        raw = tuple(registers[off : off + tag.count])
+        value = raw_to_engineering(tag, raw)
+        out[tag.name] = TagValue(value, assess(tag, value), raw)
+    return out
+
+
+def bad_block(block: Block, quality: Quality) -> dict[str, TagValue]:
+    bad = TagValue(math.nan, quality, ())
+    return {tag.name: bad for tag, _ in block.tags}
+
+
+def write_blocks(tags: Mapping[str, Tag], values: Mapping[str, float]) -> list[tuple[Block, list[int]]]:
+    """Encode output values and coalesce them into as few write requests as possible."""
+    chosen = [tags[name] for name in values]
+    encoded = {name: engineering_to_raw(tags[name], v) for name, v in values.items()}
+    out = []
+    for block in coalesce(chosen, limit=MAX_WRITE_REGISTERS):
+        regs = [0] * block.count
+        for tag, off in block.tags:
+            regs[off : off + tag.count] = encoded[tag.name]
+        out.append((block, regs))
+    return out
+
+
+class StaleDetector:
+    """Marks a tag STALE after ``n`` consecutive scans of bit-identical raw registers (a frozen transmitter)."""
+
+    def __init__(self, tags: Iterable[Tag]) -> None:
+        self._limit = {t.name: t.stale_scans for t in tags if t.stale_scans > 0}
+        self._last: dict[str, tuple[int, ...]] = {}
+        self._same: dict[str, int] = {}
+
+    def apply(self, values: dict[str, TagValue]) -> None:
+        for name, limit in self._limit.items():
+            tv = values.get(name)
+            if tv is None or not tv.raw:
+                self._same[name] = 0
+                self._last.pop(name, None)
+                continue
+            same = self._same.get(name, 0) + 1 if self._last.get(name) == tv.raw else 0
+            self._same[name] = same
+            self._last[name] = tv.raw
+            if same >= limit and tv.good:
+                values[name] = TagValue(tv.value, Quality.STALE, tv.raw)

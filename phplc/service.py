@@ -1,0 +1,160 @@
+"""The service shell: wires config → I/O links → clock → scan engine → recorder, and shuts down safely.
+
+``phplc run``, ``phplc experiment`` and the tests all go through ``Service``, so they exercise the same path.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from .config import INPUT_ROLES, Config
+from .io.modbus import TagIO
+from .logread import recover_directory
+from .logsetup import MirrorToRecorder
+from .record import Recorder, RecorderSettings
+from .scan import Clock, ConfigMismatch, RealtimeClock, ScanEngine, prepare_lockstep
+from .schemas import CHANNELS
+
+
+def software_version() -> str:
+    try:
+        return version("phplc")
+    except PackageNotFoundError:  # running from a source tree without installing
+        return "0+unknown"
+
+
+@dataclass
+class RunSummary:
+    scans: int
+    stats: dict[str, float]
+    files: list[Path]
+    dropped: int
+    record_failure: str | None
+
+
+class Service:
+    """One controller instance. ``start`` connects and prepares; ``run`` scans; ``stop`` makes everything safe."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        config_text: str = "",
+        log_dir: Path | None = None,
+        mirror: MirrorToRecorder | None = None,
+        connect_wait_s: float = 5.0,
+    ) -> None:
+        self.cfg = cfg
+        self.config_text = config_text
+        self.log_dir = log_dir if log_dir is not None else Path(cfg.record.directory)
+        self.mirror = mirror
+        self.connect_wait_s = connect_wait_s
+        self.log = structlog.get_logger("phplc.service").bind(plant=cfg.plant.name)
+        b = cfg.bindings
+        read_names = {getattr(b, r) for r in INPUT_ROLES if getattr(b, r) is not None}
+        read_names |= {t.name for t in cfg.tags if t.table == "input"}
+        self.io = TagIO(cfg, [t for t in cfg.tags if t.name in read_names])
+        self.recorder: Recorder | None = None
+        self.engine: ScanEngine | None = None
+        self.stop_event = threading.Event()
+
+    def start(self) -> ScanEngine:
+        cfg = self.cfg
+        connected = self.io.start(wait_s=self.connect_wait_s)
+        clock: Clock
+        if cfg.scan.clock == "lockstep":
+            if not connected:
+                self.io.close()
+                raise ConfigMismatch("lockstep: the emulator did not answer; it must be up before the first scan")
+            clock = prepare_lockstep(cfg, self.io)
+        else:
+            clock = RealtimeClock(cfg.scan.period_s)
+        if cfg.record.enabled:
+            self.recorder = self._open_recorder()
+        self.engine = ScanEngine(cfg, self.io, clock, recorder=self.recorder)
+        self.engine.event(
+            0.0,
+            "config_loaded",
+            version=software_version(),
+            config_sha256=cfg.sha256(),
+            strategy=cfg.strategy.kind,
+            clock=cfg.scan.clock,
+            period_s=cfg.scan.period_s,
+            connected=connected,
+        )
+        return self.engine
+
+    def _open_recorder(self) -> Recorder:
+        prefix = self.cfg.plant.name
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        for res in recover_directory(self.log_dir, prefix):
+            self.log.warning("log_recovered", path=str(res.path_out), messages=res.messages)
+        rec = self.cfg.record
+        settings = RecorderSettings(
+            directory=self.log_dir,
+            prefix=prefix,
+            flush_interval_s=rec.flush_interval_s,
+            rotate_bytes=int(rec.rotate_mb * 2**20),
+            rotate_seconds=rec.rotate_hours * 3600.0,
+        )
+        recorder = Recorder(
+            settings,
+            CHANNELS,
+            metadata={
+                "phplc": {
+                    "version": software_version(),
+                    "plant": self.cfg.plant.name,
+                    "strategy": self.cfg.strategy.kind,
+                    "clock": self.cfg.scan.clock,
+                    "config_sha256": self.cfg.sha256(),
+                    "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                },
+            },
+            attachments={
+                "config.json": self.cfg.canonical_json().encode(),
+                **({"config.toml": self.config_text.encode()} if self.config_text else {}),
+            },
+        )
+        recorder.start()
+        if self.mirror is not None:
+            self.mirror.recorder = recorder
+        return recorder
+
+    def run(self, duration_s: float | None = None) -> None:
+        assert self.engine is not None, "start() first"
+        self.engine.run(duration_s=duration_s, stop=self.stop_event)
+
+    def stop(self) -> RunSummary:
+        """Write safe outputs, finish the log, close the links. Never raises."""
+        engine = self.engine
+        failures: list[str] = []
+        stats: dict[str, Any] = {}
+        try:
+            if engine is not None:
+                failures = engine.write_safe_outputs()
+                stats = engine.stats.summary()
+                t = engine.last_record["t"] if engine.last_record else 0.0
+                engine.event(t, "shutdown", safe_outputs_written=not failures, **stats)
+        except Exception as exc:  # shutdown must finish whatever happened
+            self.log.error("shutdown_error", error=str(exc))
+        if self.mirror is not None:
+            self.mirror.recorder = None
+        files: list[Path] = []
+        dropped = 0
+        failure = None
+        if self.recorder is not None:
+            self.recorder.close()
+            files = self.recorder.files
+            dropped = self.recorder.dropped
+            failure = self.recorder.failed
+        self.io.close()
+        if failures:
+            self.log.error("safe_outputs_not_written", failures=failures)
+        return RunSummary(int(stats.get("scans", 0)), stats, files, dropped, failure)

@@ -1,0 +1,145 @@
+"""``plant-emulator``: serve the pilot plant over Modbus TCP, print its register map, run its calibration test."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import structlog
+
+from .config import ConfigError, EmulatorConfig, load_config, load_scenarios
+from .plant import Plant
+from .registers import RegisterMap
+from .server import EmulatorDevice, EmulatorServer
+
+
+def configure_logging(level: str = "info") -> None:
+    """structlog: JSON lines for services and pipes, a console renderer on a TTY."""
+    renderer: structlog.typing.Processor = (
+        structlog.dev.ConsoleRenderer() if sys.stderr.isatty() else structlog.processors.JSONRenderer()
+    )
+    structlog.configure(
+        processors=[
+            structlog.contextvars.merge_contextvars,
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            renderer,
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(logging.getLevelNamesMapping()[level.upper()]),
+        logger_factory=structlog.PrintLoggerFactory(sys.stderr),
+        cache_logger_on_first_use=True,
+    )
+
+
+def _load(path: str | None) -> EmulatorConfig:
+    try:
+        return load_config(Path(path) if path else None)
+    except ConfigError as exc:
+        print(str(exc), file=sys.stderr)
+        raise SystemExit(2) from exc
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    config = _load(args.config)
+    s = config.server
+    plant = Plant(config.plant, seed=s.seed if args.seed is None else args.seed)
+    device = EmulatorDevice(
+        plant,
+        RegisterMap.build(config.modbus),
+        lockstep=s.lockstep or args.lockstep,
+        step_dt_s=args.step_dt if args.step_dt is not None else s.step_dt_s,
+        scenarios=load_scenarios(config, Path(args.config) if args.config else None),
+        unit_id=s.unit_id,
+    )
+    server = EmulatorServer(
+        device,
+        host=args.host or s.host,
+        port=s.port if args.port is None else args.port,
+        realtime_tick_s=s.realtime_tick_s,
+        speed=args.speed if args.speed is not None else s.speed,
+    )
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await server.start()
+        if args.port_file:
+            Path(args.port_file).write_text(f"{server.port}\n", encoding="utf-8")
+        try:
+            await stop.wait()
+        finally:
+            await server.stop()
+
+    asyncio.run(main())
+    return 0
+
+
+def cmd_registers(args: argparse.Namespace) -> int:
+    config = _load(args.config)
+    regmap = RegisterMap.build(config.modbus)
+    if args.json:
+        print(json.dumps({"unit_id": config.server.unit_id, "registers": regmap.as_json()}, indent=2))
+        return 0
+    print(f"{'table':8} {'addr':>5} {'n':>2} {'type':8} {'access':6} {'units':6} name")
+    for spec in regmap.specs:
+        access = "rw" if spec.writable else "r"
+        print(
+            f"{spec.table.value:8} {spec.address:5d} {spec.count:2d} {spec.dtype.value:8} {access:6} "
+            f"{spec.units:6} {spec.name}"
+        )
+    return 0
+
+
+def cmd_relay_test(args: argparse.Namespace) -> int:
+    from .calibration import relay_test
+
+    config = _load(args.config)
+    result = relay_test(config.plant, args.line, seed=config.server.seed)
+    print(json.dumps({"line": args.line, "ku": result.ku, "pu_s": result.pu_s, "cycles": result.cycles}))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="plant-emulator", description=__doc__)
+    parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    serve = sub.add_parser("serve", help="serve the plant over Modbus TCP")
+    serve.add_argument("--config", help="emulator config TOML (default: the shipped config/plant.toml)")
+    serve.add_argument("--host", help="bind address (default from config: 127.0.0.1)")
+    serve.add_argument("--port", type=int, help="TCP port (0 picks a free one)")
+    serve.add_argument("--lockstep", action="store_true", help="advance only on writes of the step register")
+    serve.add_argument("--step-dt", type=float, help="lockstep step length in seconds")
+    serve.add_argument("--speed", type=float, help="real-time mode: plant seconds per wall second")
+    serve.add_argument("--seed", type=int, help="noise seed (one seed reproduces a run exactly)")
+    serve.add_argument("--port-file", help="write the bound port to this file once listening")
+    serve.set_defaults(func=cmd_serve)
+
+    regs = sub.add_parser("registers", help="print the register map")
+    regs.add_argument("--config")
+    regs.add_argument("--json", action="store_true", help="machine-readable map for other tools")
+    regs.set_defaults(func=cmd_registers)
+
+    relay = sub.add_parser("relay-test", help="relay-feedback test of one flow loop on the model (calibration)")
+    relay.add_argument("--config")
+    relay.add_argument("--line", choices=["acid", "base"], default="acid")
+    relay.set_defaults(func=cmd_relay_test)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging(args.log_level)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

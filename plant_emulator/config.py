@@ -1,0 +1,100 @@
+"""The emulator's config file: the plant parameters plus ``[server]`` and ``[modbus]`` sections.
+
+One TOML file describes one emulated plant. Plant parameters are validated by ``PlantParams`` (each with its source
+note); the server and register-encoding sections are validated here. Every error names its key path and the file.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .faults import Scenario, load_scenario
+from .params import PlantParams
+from .registers import ModbusMapSettings
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "plant.toml"
+
+
+class ConfigError(Exception):
+    """An invalid emulator config; ``problems`` holds one ``key.path: reason`` line each."""
+
+    def __init__(self, source: str, problems: list[str]) -> None:
+        self.source = source
+        self.problems = problems
+        super().__init__("\n".join(f"{source}: {p}" for p in problems))
+
+
+class ServerSettings(BaseModel):
+    """How the device is served."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    host: str = Field("127.0.0.1", description="bind address; loopback unless told otherwise")
+    port: int = Field(5020, ge=0, le=65535, description="TCP port (0: pick a free one)")
+    unit_id: int = Field(1, ge=1, le=247, description="Modbus unit (device) id")
+    lockstep: bool = Field(False, description="advance only when a client writes the step register")
+    step_dt_s: float = Field(0.1, ge=0.001, le=60.0, description="lockstep step length; clients may rewrite it")
+    speed: float = Field(1.0, gt=0, le=1000, description="real-time mode: plant seconds per wall second")
+    realtime_tick_s: float = Field(0.05, gt=0, le=1.0, description="real-time mode: plant update period")
+    seed: int = Field(1, ge=0, description="seed of the plant's noise generator")
+    scenarios: list[str] = Field(
+        default_factory=list, description="scenario files, selectable by index over Modbus (relative to this file)"
+    )
+
+
+class EmulatorConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+    server: ServerSettings = ServerSettings()
+    modbus: ModbusMapSettings = ModbusMapSettings()
+    plant: PlantParams
+
+
+def _problems(exc: ValidationError, prefix: str = "") -> list[str]:
+    out = []
+    for err in exc.errors():
+        path = ".".join(str(p) for p in err["loc"])
+        out.append(f"{prefix}{path}: {err['msg']}")
+    return out
+
+
+def parse_config(data: dict[str, Any], source: str) -> EmulatorConfig:
+    """Validate a parsed TOML document; plant keys sit at top level beside ``[server]`` and ``[modbus]``."""
+    data = dict(data)
+    problems: list[str] = []
+    server: ServerSettings | None = None
+    modbus: ModbusMapSettings | None = None
+    plant: PlantParams | None = None
+    try:
+        server = ServerSettings.model_validate(data.pop("server", {}))
+    except ValidationError as exc:
+        problems += _problems(exc, "server.")
+    try:
+        modbus = ModbusMapSettings.model_validate(data.pop("modbus", {}))
+    except ValidationError as exc:
+        problems += _problems(exc, "modbus.")
+    try:
+        plant = PlantParams.model_validate(data)
+    except ValidationError as exc:
+        problems += _problems(exc)
+    if problems or server is None or modbus is None or plant is None:
+        raise ConfigError(source, problems)
+    return EmulatorConfig(server=server, modbus=modbus, plant=plant)
+
+
+def load_config(path: Path | None = None) -> EmulatorConfig:
+    path = path or DEFAULT_CONFIG
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(str(path), [f"cannot read: {exc.strerror}"]) from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), [f"TOML syntax: {exc}"]) from exc
+    return parse_config(data, str(path))
+
+
+def load_scenarios(config: EmulatorConfig, config_path: Path | None) -> list[Scenario]:
+    base = (config_path or DEFAULT_CONFIG).resolve().parent
+    return [load_scenario((base / p) if not Path(p).is_absolute() else Path(p)) for p in config.server.scenarios]

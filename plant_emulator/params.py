@@ -1,0 +1,363 @@
+"""Plant parameters: one validated, immutable record per plant, each value with its source.
+
+Every field's ``description`` says where the value comes from: a section, equation or figure of Naseer & Khan
+("Hybrid fuzzy logic and PID controller for pH neutralization pilot plant"), or "assumed:" with the reason.
+The shipped ``config/plant.toml`` carries the same values with the same notes as comments;
+``PlantParams.default()`` is the field defaults, and a test keeps the two equal.
+
+Units throughout: flow L/min, concentration mol/L, volume L, time s, conductivity mS/cm, valve travel %.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from . import chemistry
+
+__all__ = [
+    "EMULATOR_SECTIONS",
+    "MAX_FEED_CONCENTRATION_MOL_L",
+    "AcidConductivityMeterParams",
+    "BaseConductivityMeterParams",
+    "ChemistryParams",
+    "ConductivityMeterParams",
+    "FlowTransmitterParams",
+    "LineParams",
+    "PhMeterParams",
+    "PlantConfigError",
+    "PlantParams",
+    "PumpParams",
+    "SimulationParams",
+    "TankParams",
+    "ValveParams",
+    "format_validation_error",
+    "initial_beta",
+    "load_plant_params",
+]
+
+MAX_FEED_CONCENTRATION_MOL_L = 1.0
+"""Upper bound of any feed concentration: the Kohlrausch conductivity model is dilute-solution physics and is
+monotone (hence invertible) only up to ~1.6 mol/L for H2SO4; 1 M is already ~20× the paper's 0.052 M."""
+
+EMULATOR_SECTIONS = frozenset({"server", "modbus"})
+"""Top-level tables of the emulator config file that are not plant parameters (see ``plant_emulator.config``);
+``load_plant_params`` skips them so one file can serve both."""
+
+
+class _Params(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SimulationParams(_Params):
+    max_substep_s: float = Field(
+        0.05,
+        gt=0.0,
+        le=1.0,
+        description="assumed: line dynamics sub-step; lags are exact per sub-step, so this only bounds how "
+        "finely backlash, stroke-rate limit and dead time are resolved (all ≫ 0.05 s)",
+    )
+    ph_update_interval_s: float = Field(
+        0.5,
+        gt=0.0,
+        le=5.0,
+        description="assumed: longest interval between pH (eq. 10) evaluations within one step; the "
+        "electrode lag integrates pH linearly in between, exact to well under 0.1 % for a 5 s electrode",
+    )
+
+
+class ChemistryParams(_Params):
+    k1: float = Field(
+        chemistry.K1_DEFAULT, gt=0.0, description="paper §4: first dissociation constant of H2SO4"
+    )
+    k2: float = Field(
+        chemistry.K2_DEFAULT, gt=0.0, description="paper §4: second dissociation constant of H2SO4"
+    )
+    kw: float = Field(
+        chemistry.KW_DEFAULT, gt=0.0, description="paper §4: ionic product of water (printed 1.0e14, a typo)"
+    )
+
+
+class TankParams(_Params):
+    volume_l: float = Field(
+        2.5, gt=0.0, le=1000.0, description="assumed: bench-scale mixer VE220 (not given)"
+    )
+    initial_ph: float = Field(
+        3.0, gt=0.0, lt=14.0, description="paper §4, Fig. 5: the response starts at pH 3"
+    )
+    initial_sulfate_mol_l: float = Field(
+        0.0173,
+        ge=0.0,
+        le=MAX_FEED_CONCENTRATION_MOL_L,
+        description="assumed: α of the neutral operating point, C1/3 with F2 = 2·F1 at C1 = C2 = 0.052 M; "
+        "the tank holds the plant's own mix, acidified to initial_ph (β solved by bisection)",
+    )
+
+
+class PumpParams(_Params):
+    max_flow_lpm: float = Field(
+        1.0, gt=0.0, le=100.0, description="assumed: bench metering pump, matches the 0–1 L/min flow meters"
+    )
+
+
+class ValveParams(_Params):
+    characteristic: Literal["linear", "equal_percentage"] = Field(
+        "linear",
+        description="assumed: linear, so the flow loop's gain is the same across the range, as the paper's "
+        "single Ziegler–Nichols tuning (§5) presumes",
+    )
+    rangeability: float = Field(
+        50.0, gt=1.0, le=1000.0, description="assumed: typical inherent rangeability (equal_percentage only)"
+    )
+    deadband_pct: float = Field(
+        2.5,
+        ge=0.0,
+        lt=20.0,
+        description="paper §5, Fig. 6: backlash width; gives the 2–6 % opening/closing flow difference",
+    )
+    tau_open_s: float = Field(
+        48.1, gt=0.0, le=1000.0, description="calibrated: actuator lag opening, to Ku = 18, Pu = 33 s (§5)"
+    )
+    tau_close_s: float = Field(
+        38.5,
+        gt=0.0,
+        le=1000.0,
+        description="calibrated: actuator lag closing, tau_open/1.25; §8: valves rise and fall differently",
+    )
+    stroke_rate_limit_pct_s: float | None = Field(
+        2.0,
+        gt=0.0,
+        le=1000.0,
+        description="assumed: small electric actuator, 50 s full stroke; omit the key for no limit",
+    )
+
+
+class FlowTransmitterParams(_Params):
+    range_low_lpm: float = Field(
+        0.0, ge=-100.0, le=100.0, description="assumed: Table 1 (4, 5) FT200/FT210 4 mA point, 0 L/min"
+    )
+    range_high_lpm: float = Field(
+        1.0, gt=-100.0, le=100.0, description="assumed: 20 mA point at the pump capacity (brief default)"
+    )
+    tau_s: float = Field(
+        10.0,
+        gt=0.0,
+        le=1000.0,
+        description="assumed: heavy damping, as used to smooth a metering pump's pulsation (§5 calibration "
+        "then fixes the valve lags and dead time)",
+    )
+    noise_sd_lpm: float = Field(
+        0.0002,
+        ge=0.0,
+        le=10.0,
+        description="assumed: 0.02 % of span, residual electronics noise; the 10 s damping has already "
+        "smoothed the process noise",
+    )
+
+    @model_validator(mode="after")
+    def _range_ordered(self) -> Self:
+        if not self.range_high_lpm > self.range_low_lpm:
+            raise ValueError("range_high_lpm must be greater than range_low_lpm")
+        return self
+
+
+class LineParams(_Params):
+    feed_concentration_mol_l: float = Field(
+        0.052,
+        ge=0.0,
+        le=MAX_FEED_CONCENTRATION_MOL_L,
+        description="paper §7, experiment 1: 0.052 M H2SO4 and 0.052 M NaOH",
+    )
+    pump: PumpParams = PumpParams()
+    valve: ValveParams = ValveParams()
+    transport_delay_s: float = Field(
+        2.9,
+        ge=0.0,
+        le=600.0,
+        description="calibrated: lumped dead time between stem and delivered flow (pump and pipe hydraulics, "
+        "meter update), to Ku = 18, Pu = 33 s (§5)",
+    )
+    flow_transmitter: FlowTransmitterParams = FlowTransmitterParams()
+
+
+class PhMeterParams(_Params):
+    range_low_ph: float = Field(
+        0.0, ge=-2.0, le=16.0, description="assumed: 4 mA point of the pH transmitter"
+    )
+    range_high_ph: float = Field(
+        14.0, ge=-2.0, le=16.0, description="assumed: 20 mA point of the pH transmitter"
+    )
+    tau_s: float = Field(
+        5.0,
+        gt=0.0,
+        le=1000.0,
+        description="assumed: Table 1 (1) glass electrode, t90 ≈ 12 s in a stirred solution",
+    )
+    noise_sd_ph: float = Field(0.01, ge=0.0, le=2.0, description="assumed: typical pH reading noise")
+
+    @model_validator(mode="after")
+    def _range_ordered(self) -> Self:
+        if not self.range_high_ph > self.range_low_ph:
+            raise ValueError("range_high_ph must be greater than range_low_ph")
+        return self
+
+
+class ConductivityMeterParams(_Params):
+    """A conductivity meter on a feed tank (Table 1, items 2 and 3); the model is in ``instruments``."""
+
+    kohlrausch_k: float = Field(
+        117.2,
+        gt=0.0,
+        le=10000.0,
+        description="Kohlrausch coefficient K in κ = c·(Λ0 − K·√c), S·cm²/mol per √(mol/L)",
+    )
+    range_low_mscm: float = Field(0.0, ge=0.0, le=2000.0, description="assumed: 4 mA point")
+    range_high_mscm: float = Field(50.0, gt=0.0, le=2000.0, description="assumed: 20 mA point")
+    tau_s: float = Field(
+        5.0, gt=0.0, le=1000.0, description="assumed: conductivity cell and transmitter damping"
+    )
+    noise_sd_mscm: float = Field(
+        0.05, ge=0.0, le=100.0, description="assumed: typical reading noise of a process conductivity meter"
+    )
+
+    @model_validator(mode="after")
+    def _range_ordered(self) -> Self:
+        if not self.range_high_mscm > self.range_low_mscm:
+            raise ValueError("range_high_mscm must be greater than range_low_mscm")
+        return self
+
+
+class AcidConductivityMeterParams(ConductivityMeterParams):
+    """Meter on acid tank VE200 (H2SO4)."""
+
+    kohlrausch_k: float = Field(
+        448.7,
+        gt=0.0,
+        le=10000.0,
+        description="Debye–Hückel–Onsager limiting law applied per equivalent to fully dissociated H2SO4 "
+        "(2 H+ + SO4²⁻, first order): K = 2√2·(60.20 + 0.229·429.8), S·cm²/mol per √(mol/L)",
+    )
+    range_high_mscm: float = Field(
+        100.0, gt=0.0, le=2000.0, description="assumed: 20 mA point; 0.052 M reads ≈ 39.4 mS/cm"
+    )
+
+
+class BaseConductivityMeterParams(ConductivityMeterParams):
+    """Meter on base tank VE210 (NaOH)."""
+
+    kohlrausch_k: float = Field(
+        117.2,
+        gt=0.0,
+        le=10000.0,
+        description="Debye–Hückel–Onsager limiting law for 1:1 NaOH at 25 °C: K = 60.20 + 0.229·248.7, "
+        "S·cm²/mol per √(mol/L)",
+    )
+    range_high_mscm: float = Field(
+        50.0, gt=0.0, le=2000.0, description="assumed: 20 mA point; 0.052 M reads ≈ 11.5 mS/cm"
+    )
+
+
+class PlantParams(_Params):
+    simulation: SimulationParams = SimulationParams()
+    chemistry: ChemistryParams = ChemistryParams()
+    tank: TankParams = TankParams()
+    acid_line: LineParams = LineParams()
+    base_line: LineParams = LineParams()
+    ph_meter: PhMeterParams = PhMeterParams()
+    acid_conductivity_meter: AcidConductivityMeterParams = AcidConductivityMeterParams()
+    base_conductivity_meter: BaseConductivityMeterParams = BaseConductivityMeterParams()
+
+    @model_validator(mode="after")
+    def _initial_ph_reachable(self) -> Self:
+        # The tank's β is solved for initial_ph with α = initial_sulfate; pH rises monotonically with β from
+        # pH(α, 0), so a target below that is unreachable (it would need more acid than the stated sulfate).
+        c = self.chemistry
+        alpha = self.tank.initial_sulfate_mol_l
+        floor = chemistry.ph(alpha, 0.0, k1=c.k1, k2=c.k2, kw=c.kw)
+        if self.tank.initial_ph < floor:
+            raise ValueError(
+                f"tank.initial_ph {self.tank.initial_ph} is below {floor:.3f}, the pH of "
+                f"initial_sulfate_mol_l = {alpha} with no base: raise initial_ph or the sulfate"
+            )
+        return self
+
+    @classmethod
+    def default(cls) -> PlantParams:
+        """The shipped plant (``config/plant.toml``): the field defaults."""
+        return cls()
+
+    def line(self, name: Literal["acid", "base"]) -> LineParams:
+        return self.acid_line if name == "acid" else self.base_line
+
+
+def initial_beta(params: PlantParams) -> float:
+    """β (mol/L [Na+]) that gives ``tank.initial_ph`` at α = ``tank.initial_sulfate_mol_l``.
+
+    pH is strictly increasing in β, so bisection on a bracket [0, β_hi] converges unconditionally; β_hi is
+    2α plus the free OH⁻ of the target pH plus a margin, where the pH is certainly above the target.
+    """
+    c = params.chemistry
+    alpha = params.tank.initial_sulfate_mol_l
+    target = params.tank.initial_ph
+
+    def f(beta: float) -> float:
+        return chemistry.ph(alpha, beta, k1=c.k1, k2=c.k2, kw=c.kw) - target
+
+    lo, hi = 0.0, 2.0 * alpha + 2.0 * c.kw * math.pow(10.0, target) + 1e-3
+    while f(hi) < 0.0:  # pragma: no cover - the bracket above already holds for any target < 14
+        hi *= 2.0
+    if f(lo) >= 0.0:
+        return 0.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if f(mid) < 0.0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-15 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
+class PlantConfigError(ValueError):
+    """An invalid plant parameter file; the message lists each problem with its key path and the file name."""
+
+    def __init__(self, source: str, problems: list[str]) -> None:
+        self.source = source
+        self.problems = problems
+        super().__init__(f"{source}: invalid plant parameters:\n" + "\n".join(f"  {p}" for p in problems))
+
+
+def format_validation_error(exc: ValidationError) -> list[str]:
+    """One ``key.path[index]: message`` line per pydantic error (the form config errors are reported in)."""
+    out: list[str] = []
+    for err in exc.errors():
+        path = ""
+        for part in err["loc"]:
+            path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else str(part))
+        msg = err["msg"]
+        out.append(f"{path}: {msg}" if path else msg)
+    return out
+
+
+def load_plant_params(path: str | Path) -> PlantParams:
+    """Read and validate a plant TOML file; raises ``PlantConfigError`` naming the file and every bad key.
+
+    The emulator's ``[server]`` and ``[modbus]`` tables may sit in the same file and are skipped here.
+    """
+    p = Path(path)
+    try:
+        data: dict[str, Any] = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise PlantConfigError(str(p), [f"cannot read: {exc.strerror or exc}"]) from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise PlantConfigError(str(p), [f"TOML syntax: {exc}"]) from exc
+    data = {k: v for k, v in data.items() if k not in EMULATOR_SECTIONS}
+    try:
+        return PlantParams.model_validate(data)
+    except ValidationError as exc:
+        raise PlantConfigError(str(p), format_validation_error(exc)) from exc

@@ -1,0 +1,433 @@
+"""The plant as a Modbus TCP device (pymodbus 3.16 ``SimDevice`` with an ``action`` callback).
+
+Input registers are refreshed lazily: every plant step re-encodes one register image, and the action copies it into
+the device's input block when a read arrives. Holding-register writes are validated as a whole before pymodbus stores
+them (a partial float, a read-only or unmapped address, an out-of-range value: the write is refused with an exception
+response and nothing of it takes effect), then applied to the plant in map order with the lockstep step last, so a
+single write of [acid cmd, base cmd, step] sets the valves and then advances the plant before the response leaves.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, TypeVar
+
+import structlog
+from pymodbus.constants import ExcCodes
+from pymodbus.pdu import ExceptionResponse, ModbusPDU
+from pymodbus.server import ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from .faults import Scenario, SensorFault
+from .plant import Plant, PlantSnapshot
+from .registers import (
+    FAULTABLE_SENSORS,
+    STATUS_ACID_PUMP,
+    STATUS_BASE_PUMP,
+    STATUS_FAULT_ACTIVE,
+    STATUS_LOCKSTEP,
+    STATUS_SCENARIO,
+    RegisterMap,
+    RegisterSpec,
+    Table,
+)
+
+#: Upper bound of steps one write of the step register may request (bounds the time one request can take).
+MAX_STEPS_PER_WRITE = 1000
+_READ_FCS = {3, 4, 23}
+_WRITE_FCS = {6, 16, 22, 23}
+Line = Literal["acid", "base"]
+T = TypeVar("T")
+
+
+class WriteRejected(Exception):
+    """A holding-register write that must be answered with a Modbus exception."""
+
+    def __init__(self, code: ExcCodes, reason: str) -> None:
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+@dataclass
+class DeviceCounters:
+    """What the device has done, for logs and tests."""
+
+    reads: int = 0
+    writes: int = 0
+    rejected: int = 0
+    steps: int = 0
+    last_rejection: str = ""
+    rejections: list[str] = field(default_factory=list)
+
+
+class EmulatorDevice:
+    """Binds one ``Plant`` to the register map and implements the device's behaviour."""
+
+    def __init__(
+        self,
+        plant: Plant,
+        regmap: RegisterMap,
+        *,
+        lockstep: bool,
+        step_dt_s: float,
+        scenarios: Sequence[Scenario] = (),
+        unit_id: int = 1,
+    ) -> None:
+        if not 0.001 <= step_dt_s <= 60.0:
+            raise ValueError(f"step_dt_s {step_dt_s} outside 0.001–60 s")
+        self.plant = plant
+        self.regmap = regmap
+        self.lockstep = lockstep
+        self.step_dt_s = step_dt_s
+        self.scenarios = tuple(scenarios)
+        self.unit_id = unit_id
+        self.counters = DeviceCounters()
+        self._rejected_by_action = False
+        self.scenario_active = False
+        self.log = structlog.get_logger("plant_emulator.device")
+        self._holding = regmap.encode_image(Table.HOLDING, self._initial_holding())
+        self._input = regmap.encode_image(Table.INPUT, self._input_values(plant.snapshot()))
+
+    # -- register images -------------------------------------------------------------------------------------------
+    def _initial_holding(self) -> dict[str, float]:
+        snap = self.plant.snapshot()
+        values: dict[str, float] = {
+            "acid_valve_cmd": snap.acid_valve_position_pct,
+            "base_valve_cmd": snap.base_valve_position_pct,
+            "step": 0,
+            "step_dt": round(self.step_dt_s * 1000),
+            "acid_feed_conc": self.plant.feed_concentration("acid"),
+            "base_feed_conc": self.plant.feed_concentration("base"),
+        }
+        return values
+
+    def _input_values(self, snap: PlantSnapshot) -> dict[str, float]:
+        status = STATUS_LOCKSTEP if self.lockstep else 0
+        status |= STATUS_ACID_PUMP if snap.acid_pump_running else 0
+        status |= STATUS_BASE_PUMP if snap.base_pump_running else 0
+        status |= STATUS_FAULT_ACTIVE if snap.fault_bits else 0
+        status |= STATUS_SCENARIO if self.scenario_active else 0
+        return {
+            "ph": snap.ph,
+            "acid_flow": snap.acid_flow_lpm,
+            "base_flow": snap.base_flow_lpm,
+            "acid_conductivity": snap.acid_conductivity_mscm,
+            "base_conductivity": snap.base_conductivity_mscm,
+            "acid_valve_position": snap.acid_valve_position_pct,
+            "base_valve_position": snap.base_valve_position_pct,
+            "plant_time": snap.time_s,
+            "step_count": self.counters.steps,
+            "status": status,
+            "fault_bits": snap.fault_bits,
+            "true_ph": snap.true_ph,
+        }
+
+    def refresh_inputs(self) -> None:
+        self._input = self.regmap.encode_image(Table.INPUT, self._input_values(self.plant.snapshot()))
+
+    def input_image(self) -> list[int]:
+        return list(self._input)
+
+    def holding_value(self, name: str) -> float:
+        spec = self.regmap.by_name[name]
+        return spec.decode(self._holding[spec.address : spec.address + spec.count])
+
+    # -- time ------------------------------------------------------------------------------------------------------
+    def advance(self, dt_s: float, steps: int = 1) -> None:
+        """Advance the plant ``steps`` times by ``dt_s`` and refresh the input image once."""
+        for _ in range(steps):
+            self.plant.step(dt_s)
+            self.counters.steps += 1
+        self.refresh_inputs()
+
+    # -- pymodbus device -------------------------------------------------------------------------------------------
+    def sim_device(self) -> SimDevice:
+        """The pymodbus device: separate input and holding blocks; coils and discrete inputs refuse every request."""
+        holding = [
+            SimData(address=s.address, count=s.slot_count, values=0, datatype=DataType.REGISTERS)
+            for s in self.regmap.table(Table.HOLDING)
+        ]
+        inputs = [
+            SimData(address=s.address, count=s.slot_count, values=0, datatype=DataType.REGISTERS)
+            for s in self.regmap.table(Table.INPUT)
+        ]
+        bits = [SimData(address=0, count=1, values=False, datatype=DataType.BITS)]
+        device = SimDevice(id=self.unit_id, simdata=(bits, list(bits), holding, inputs), action=self.action)
+        return device
+
+    async def action(
+        self,
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        registers: list[int],
+        set_values: list[int] | list[bool] | None,
+    ) -> ExcCodes | None:
+        """Called by pymodbus for every request, before it reads or stores the block."""
+        if function_code in (1, 2, 5, 15):
+            return self._reject(ExcCodes.ILLEGAL_FUNCTION, f"function code {function_code} not supported")
+        if set_values is None:
+            self.counters.reads += 1
+            if function_code == 4:
+                registers[: len(self._input)] = self._input
+            else:
+                registers[: len(self._holding)] = self._holding
+            return None
+        if function_code == 4:  # internal refresh of the input block; nothing else writes input registers
+            return None
+        try:
+            self._write(address, [int(v) for v in set_values])
+        except WriteRejected as exc:
+            return self._reject(exc.code, exc.reason)
+        # pymodbus stores set_values after we return: hand back what we decided (e.g. clear_faults reads back 0).
+        set_values[:] = self._holding[address : address + len(set_values)]  # type: ignore[assignment]
+        registers[: len(self._holding)] = self._holding
+        self.counters.writes += 1
+        return None
+
+    def _reject(self, code: ExcCodes, reason: str) -> ExcCodes:
+        self.counters.rejected += 1
+        self.counters.last_rejection = reason
+        if len(self.counters.rejections) < 1000:
+            self.counters.rejections.append(reason)
+        self._rejected_by_action = True
+        self.log.warning("request_rejected", reason=reason, modbus_exception=code.name)
+        return code
+
+    def trace_pdu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU:
+        """Server hook on every PDU: counts and logs exception responses that pymodbus itself produced
+        (unmapped address, malformed request), so that every refused request is logged exactly once."""
+        if sending and isinstance(pdu, ExceptionResponse):
+            if self._rejected_by_action:
+                self._rejected_by_action = False
+            else:
+                reason = f"function code {pdu.function_code & 0x7F}: refused by the server"
+                self.counters.rejected += 1
+                self.counters.last_rejection = reason
+                if len(self.counters.rejections) < 1000:
+                    self.counters.rejections.append(reason)
+                self.log.warning("request_rejected", reason=reason, modbus_exception=ExcCodes(pdu.exception_code).name)
+        return pdu
+
+    def _write(self, address: int, values: list[int]) -> None:
+        """Validate the whole write, then apply it; raises WriteRejected and changes nothing on any problem."""
+        end = address + len(values)
+        touched: list[RegisterSpec] = []
+        for a in range(address, end):
+            spec = self.regmap.owner(Table.HOLDING, a)
+            if spec is None:
+                raise WriteRejected(ExcCodes.ILLEGAL_ADDRESS, f"holding register {a} is not mapped")
+            if spec.address < address or spec.address + spec.count > end:
+                raise WriteRejected(
+                    ExcCodes.ILLEGAL_ADDRESS, f"write {address}..{end - 1} splits {spec.name} ({spec.count} registers)"
+                )
+            if not touched or touched[-1] is not spec:
+                touched.append(spec)
+        image = list(self._holding)
+        image[address:end] = values
+        new: dict[str, float] = {}
+        for spec in touched:
+            value = spec.decode(image[spec.address : spec.address + spec.count])
+            problem = spec.check_write(value)
+            if problem:
+                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, problem)
+            new[spec.name] = value
+        steps = 0
+        if "step" in new:
+            steps = (int(new["step"]) - int(self.holding_value("step"))) % 65536
+            if steps and not self.lockstep:
+                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, "step written, but the emulator runs in real time")
+            if steps > MAX_STEPS_PER_WRITE:
+                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"step advance {steps} > {MAX_STEPS_PER_WRITE}")
+        if "scenario_select" in new and int(new["scenario_select"]) > len(self.scenarios):
+            raise WriteRejected(
+                ExcCodes.ILLEGAL_VALUE,
+                f"scenario_select {int(new['scenario_select'])}: only {len(self.scenarios)} scenario(s) configured",
+            )
+        if new.get("clear_faults"):
+            spec = self.regmap.by_name["clear_faults"]
+            image[spec.address : spec.address + spec.count] = spec.encode(0)
+        self._holding = image
+        self._apply(new)
+        if steps:
+            self.advance(self.step_dt_s, steps)
+
+    def _apply(self, new: dict[str, float]) -> None:
+        plant = self.plant
+        for line in ("acid", "base"):
+            if f"{line}_valve_cmd" in new:
+                plant.command_valve(line, new[f"{line}_valve_cmd"])
+            if f"{line}_feed_conc" in new:
+                plant.set_feed_concentration(line, new[f"{line}_feed_conc"])
+            if f"{line}_valve_stuck" in new:
+                plant.set_valve_stuck(line, bool(new[f"{line}_valve_stuck"]))
+            if f"{line}_pump_trip" in new:
+                plant.set_pump_trip(line, bool(new[f"{line}_pump_trip"]))
+        for sensor in FAULTABLE_SENSORS:
+            if f"{sensor}_fault_mode" in new or f"{sensor}_fault_value" in new:
+                mode = SensorFault(int(self.holding_value(f"{sensor}_fault_mode")))
+                plant.set_sensor_fault(sensor, mode, self.holding_value(f"{sensor}_fault_value"))
+        if "step_dt" in new:
+            self.step_dt_s = new["step_dt"] / 1000.0
+        if new.get("scenario_select"):
+            plant.start_scenario(self.scenarios[int(new["scenario_select"]) - 1])
+            self.scenario_active = True
+        if new.get("clear_faults"):
+            plant.clear_faults()
+            for sensor in FAULTABLE_SENSORS:
+                for suffix in ("mode", "value"):
+                    spec = self.regmap.by_name[f"{sensor}_fault_{suffix}"]
+                    self._holding[spec.address : spec.address + spec.count] = spec.encode(0)
+            for name in ("acid_valve_stuck", "base_valve_stuck", "acid_pump_trip", "base_pump_trip"):
+                spec = self.regmap.by_name[name]
+                self._holding[spec.address : spec.address + spec.count] = spec.encode(0)
+        self.refresh_inputs()
+
+
+class EmulatorServer:
+    """Serves an ``EmulatorDevice`` over Modbus TCP; in real-time mode also runs the plant clock."""
+
+    def __init__(
+        self,
+        device: EmulatorDevice,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 5020,
+        realtime_tick_s: float = 0.05,
+        speed: float = 1.0,
+    ) -> None:
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"speed must be > 0, got {speed}")
+        self.device = device
+        self.host = host
+        self.port = port
+        self.realtime_tick_s = realtime_tick_s
+        self.speed = speed
+        self.log = structlog.get_logger("plant_emulator.server")
+        self._server: ModbusTcpServer | None = None
+        self._clock: asyncio.Task[None] | None = None
+
+    @property
+    def bound_port(self) -> int:
+        """The TCP port actually bound (useful with port 0)."""
+        transport: Any = self._server.transport if self._server else None
+        if transport is None:
+            raise RuntimeError("server not started")
+        return int(transport.sockets[0].getsockname()[1])
+
+    async def start(self) -> None:
+        self._server = ModbusTcpServer(
+            context=[self.device.sim_device()], address=(self.host, self.port), trace_pdu=self.device.trace_pdu
+        )
+        await self._server.serve_forever(background=True)
+        self.port = self.bound_port
+        if not self.device.lockstep:
+            self._clock = asyncio.create_task(self._run_clock())
+        self.log.info(
+            "emulator_listening",
+            host=self.host,
+            port=self.port,
+            lockstep=self.device.lockstep,
+            step_dt_s=self.device.step_dt_s,
+            speed=self.speed,
+        )
+
+    async def _run_clock(self) -> None:
+        """Advance plant time with the wall clock (×speed) on absolute deadlines, skipping missed ticks."""
+        loop = asyncio.get_running_loop()
+        tick = self.realtime_tick_s
+        deadline = loop.time()
+        while True:
+            deadline += tick
+            delay = deadline - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            late_ticks = max(0, math.floor((loop.time() - deadline) / tick))
+            deadline += late_ticks * tick
+            self.device.advance(tick * self.speed * (1 + late_ticks))
+
+    async def stop(self) -> None:
+        if self._clock is not None:
+            self._clock.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._clock
+            self._clock = None
+        if self._server is not None:
+            await self._server.shutdown()
+            self._server = None
+        self.log.info("emulator_stopped", steps=self.device.counters.steps)
+
+    async def serve_until(self, stop: asyncio.Event) -> None:
+        await self.start()
+        try:
+            await stop.wait()
+        finally:
+            await self.stop()
+
+
+class ThreadedEmulator:
+    """An ``EmulatorServer`` on its own asyncio loop in a background thread (tests, experiments, benchmarks).
+
+    It is the same server as ``plant-emulator serve``, listening on real TCP; only the hosting differs.
+    """
+
+    def __init__(self, server: EmulatorServer) -> None:
+        self.server = server
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._stopped: asyncio.Event | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+
+    @property
+    def port(self) -> int:
+        return self.server.port
+
+    def start(self, timeout_s: float = 10.0) -> int:
+        self._ready.clear()
+        self._thread = threading.Thread(target=self._main, name="emulator", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            raise TimeoutError("emulator did not start")
+        if self._error is not None:
+            raise RuntimeError(f"emulator failed to start: {self._error}") from self._error
+        return self.server.port
+
+    def _main(self) -> None:
+        async def main() -> None:
+            self._loop = asyncio.get_running_loop()
+            self._stopped = asyncio.Event()
+            try:
+                await self.server.start()
+            except BaseException as exc:
+                self._error = exc
+                self._ready.set()
+                return
+            self._ready.set()
+            await self._stopped.wait()
+            await self.server.stop()
+
+        asyncio.run(main())
+
+    def call(self, fn: Callable[[], T], timeout_s: float = 10.0) -> T:
+        """Run ``fn`` on the emulator's loop (to inspect or change the plant without racing the server)."""
+        assert self._loop is not None
+
+        async def wrapper() -> T:
+            return fn()
+
+        return asyncio.run_coroutine_threadsafe(wrapper(), self._loop).result(timeout_s)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self._loop is not None and self._stopped is not None and self._thread is not None:
+            self._loop.call_soon_threadsafe(self._stopped.set)
+            self._thread.join(timeout_s)
+        self._loop = None
+        self._thread = None

@@ -1,0 +1,67 @@
+"""Shared fixtures: emulators on real loopback TCP (port 0: the OS picks), controller configs pointed at them."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from phplc.config import Config, load_config, parse_config
+from plant_emulator.params import PlantParams
+from plant_emulator.plant import Plant
+from plant_emulator.registers import ModbusMapSettings, RegisterMap
+from plant_emulator.server import EmulatorDevice, EmulatorServer, ThreadedEmulator
+
+ROOT = Path(__file__).resolve().parent.parent
+EMULATOR_TOML = ROOT / "config" / "emulator.toml"
+
+EmulatorFactory = Callable[..., ThreadedEmulator]
+
+
+@pytest.fixture
+def make_emulator() -> Iterator[EmulatorFactory]:
+    started: list[ThreadedEmulator] = []
+
+    def make(
+        *,
+        lockstep: bool = True,
+        seed: int = 1,
+        step_dt_s: float = 0.1,
+        params: PlantParams | None = None,
+        modbus: ModbusMapSettings | None = None,
+        port: int = 0,
+        speed: float = 1.0,
+    ) -> ThreadedEmulator:
+        plant = Plant(params or PlantParams.default(), seed=seed)
+        device = EmulatorDevice(plant, RegisterMap.build(modbus), lockstep=lockstep, step_dt_s=step_dt_s)
+        emu = ThreadedEmulator(EmulatorServer(device, host="127.0.0.1", port=port, speed=speed))
+        emu.start()
+        started.append(emu)
+        return emu
+
+    yield make
+    for emu in started:
+        emu.stop()
+
+
+def controller_config(port: int, tmp_path: Path, **changes: Any) -> Config:
+    """config/emulator.toml pointed at ``port``, logging under ``tmp_path``; ``changes`` patch top-level sections."""
+    data = load_config(EMULATOR_TOML).model_dump(mode="json")
+    data["devices"][0]["port"] = port
+    data["record"]["directory"] = str(tmp_path / "logs")
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            _merge(data[key], value)
+        else:
+            data[key] = value
+    return parse_config(data, "test-config")
+
+
+def _merge(into: dict[str, Any], patch: dict[str, Any]) -> None:
+    for k, v in patch.items():
+        if isinstance(v, dict) and isinstance(into.get(k), dict):
+            _merge(into[k], v)
+        else:
+            into[k] = v
