@@ -137,9 +137,7 @@ def chunk_table(quick: bool) -> dict[str, float]:
             with tempfile.TemporaryFile() as f:
                 writer = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
                 writer.start()
-                channel = writer.register_channel(
-                    "/scan", "json", writer.register_schema("s", "jsonschema", b"{}")
-                )
+                channel = writer.register_channel("/scan", "json", writer.register_schema("s", "jsonschema", b"{}"))
                 for i, data in enumerate(scans):
                     writer.add_message(channel, i, data, i, i)
                     if (i + 1) % rate_hz == 0:  # the recorder's flush every flush_interval_s = 1 s

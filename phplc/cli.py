@@ -38,7 +38,15 @@ def summary(cfg: Config) -> str:
         n = sum(1 for t in cfg.tags if t.device == d.name)
         lines.append(f"  device {d.name}: {d.host}:{d.port} unit {d.unit_id}, timeout {d.timeout_s} s, {n} tags")
     b = cfg.bindings
-    for role in ("ph", "acid_flow", "base_flow", "acid_conductivity", "base_conductivity", "acid_valve", "base_valve"):
+    for role in (
+        "ph",
+        "acid_flow",
+        "base_flow",
+        "acid_conductivity",
+        "base_conductivity",
+        "acid_valve",
+        "base_valve",
+    ):
         name = getattr(b, role)
         if name is None:
             continue
@@ -144,6 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check-config", help="validate a config file (exit 2 on errors)")
     check.add_argument("config")
     check.set_defaults(func=cmd_check_config)
+
+    from .replay import add_parser as add_replay_parser
+
+    add_replay_parser(sub)
     return parser
 
 

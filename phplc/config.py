@@ -168,7 +168,9 @@ class FuzzyConfig(Model):
             return FuzzyVariable(name, c.universe, sets)
 
         return MamdaniSISO(
-            var("ph_error", self.input), var("output", self.output), tuple(FuzzyRule(a, b) for a, b in self.rules)
+            var("ph_error", self.input),
+            var("output", self.output),
+            tuple(FuzzyRule(a, b) for a, b in self.rules),
         )
 
     @model_validator(mode="after")
@@ -215,7 +217,10 @@ class HybridConfig(Model):
 
     total_flow: float = Field(0.75, gt=0, description="acid + base flow setpoint sum (tag units, e.g. L/min)")
     initial_base_share: float = Field(
-        2 / 3, gt=0, lt=1, description="base share at start and without feedforward: stoichiometric for C1 = C2"
+        2 / 3,
+        gt=0,
+        lt=1,
+        description="base share at start and without feedforward: stoichiometric for C1 = C2",
     )
     share_min: float = Field(0.05, ge=0, lt=1)
     share_max: float = Field(0.95, gt=0, le=1)
@@ -225,10 +230,10 @@ class HybridConfig(Model):
         description="mol/L of excess base in the feed mix per unit of base share: C2 + 2·C1 (0.156 for 0.052 M)",
     )
     proportional_gain: float = Field(
-        6.0, ge=0, description="characterized proportional path: loop gain on the excess-base error (0: off)"
+        4.0, ge=0, description="characterized proportional path: loop gain on the excess-base error (0: off)"
     )
     trim_rate: float = Field(
-        0.009, ge=0, description="fuzzy velocity trim: pH/s of correction demanded at a fuzzy output of 100"
+        0.003, ge=0, description="fuzzy velocity trim: pH/s of correction demanded at a fuzzy output of 100"
     )
     trim_hold_flow_error: float = Field(
         0.05,
@@ -259,8 +264,10 @@ class FeedforwardConfig(Model):
     """Preset the base share at the stoichiometric ratio from measured feed concentrations; fuzzy trims it."""
 
     enabled: bool = False
-    acid_cell: ConductivityCell = ConductivityCell(lambda0=859.6, kohlrausch_k=0.0)
-    base_cell: ConductivityCell = ConductivityCell(lambda0=248.7, kohlrausch_k=0.0)
+    # Defaults: limiting molar conductivities of 2 H+ + SO4²⁻ and Na+ + OH⁻ at 25 °C, Kohlrausch coefficients from
+    # the Debye–Hückel–Onsager limiting law; calibrate against the real cells' readings of known standards.
+    acid_cell: ConductivityCell = ConductivityCell(lambda0=859.6, kohlrausch_k=448.7)
+    base_cell: ConductivityCell = ConductivityCell(lambda0=248.7, kohlrausch_k=117.2)
     filter_s: float = Field(5.0, gt=0, description="low-pass time constant of the concentration estimates")
 
 

@@ -132,10 +132,7 @@ class _Scanner:
                     return
                 try:
                     record = _parse(opcode, body)
-                    if isinstance(record, Chunk):
-                        records = breakup_chunk(record, validate_crc=True)
-                    else:
-                        records = [record]
+                    records = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
                 except Exception:  # corrupt record: treat as the end of the readable data
                     return
                 if isinstance(record, Header):
@@ -155,9 +152,7 @@ def _open_read(path: str | os.PathLike[str]) -> BinaryIO:
     return open(path, "rb")
 
 
-def iter_messages(
-    path: str | os.PathLike[str], topics: Iterable[str] | str | None = None
-) -> Iterator[LoggedMessage]:
+def iter_messages(path: str | os.PathLike[str], topics: Iterable[str] | str | None = None) -> Iterator[LoggedMessage]:
     """Decode the JSON messages of a finished or unfinished file in file order, optionally only ``topics``.
 
     An unfinished file yields every message up to its last complete chunk, then stops without an exception.
@@ -169,9 +164,7 @@ def iter_messages(
         scanner = _Scanner(f, wanted=frozenset({Opcode.CHANNEL, Opcode.MESSAGE}), chunks=True)
         for record in scanner:
             if isinstance(record, Channel):
-                use = record.message_encoding == "json" and (
-                    wanted_topics is None or record.topic in wanted_topics
-                )
+                use = record.message_encoding == "json" and (wanted_topics is None or record.topic in wanted_topics)
                 channels[record.id] = record.topic if use else None
             elif isinstance(record, Message):
                 topic = channels.get(record.channel_id)
@@ -295,16 +288,12 @@ def _copy_records(src: BinaryIO, out: IO[bytes]) -> tuple[int, int]:
         elif isinstance(record, Message):
             channel = channel_ids.get(record.channel_id)
             if channel is not None:
-                writer.add_message(
-                    channel, record.log_time, record.data, record.publish_time, record.sequence
-                )
+                writer.add_message(channel, record.log_time, record.data, record.publish_time, record.sequence)
                 messages += 1
         elif isinstance(record, Metadata):
             writer.add_metadata(record.name, dict(record.metadata))
         elif isinstance(record, Attachment):
-            writer.add_attachment(
-                record.create_time, record.log_time, record.name, record.media_type, record.data
-            )
+            writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
     ensure_started(scanner.header)
     writer.finish()  # type: ignore[no-untyped-call]
     return messages, scanner.valid_end
@@ -336,9 +325,7 @@ def recover(path: str | os.PathLike[str]) -> RecoveryResult:
             os.rename(path, broken)
         os.replace(tmp, path)
     _fsync_directory(path.parent)
-    return RecoveryResult(
-        path_out=path, messages=messages, truncated_bytes=size - valid_end, path_broken=broken
-    )
+    return RecoveryResult(path_out=path, messages=messages, truncated_bytes=size - valid_end, path_broken=broken)
 
 
 def recover_directory(directory: str | os.PathLike[str], prefix: str = "phplc") -> list[RecoveryResult]:

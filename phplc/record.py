@@ -272,9 +272,7 @@ class Recorder:
         self._current: _OpenFile | None = None
         self._files: list[Path] = []
         self._file_seq = 0
-        self._rotate_ns = (
-            math.ceil(settings.rotate_seconds * 1e9) if math.isfinite(settings.rotate_seconds) else 0
-        )
+        self._rotate_ns = math.ceil(settings.rotate_seconds * 1e9) if math.isfinite(settings.rotate_seconds) else 0
 
     # --- hot path
     def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any]) -> bool:
@@ -505,9 +503,7 @@ class Recorder:
             for name, values in self._metadata.items():
                 writer.add_metadata(name, values)
             for name, data in self._attachments.items():
-                writer.add_attachment(
-                    create_time=now, log_time=now, name=name, media_type=_media_type(name), data=data
-                )
+                writer.add_attachment(create_time=now, log_time=now, name=name, media_type=_media_type(name), data=data)
             channel_ids = []
             for channel, schema in zip(self._channels, self._schemas, strict=True):
                 schema_id = writer.register_schema(channel.schema_name, SCHEMA_ENCODING, schema)

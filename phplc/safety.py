@@ -139,7 +139,10 @@ class Safety:
         elif "ph_high" in self._active or "ph_low" in self._active:
             alarms |= self._active & {"ph_high", "ph_low"}
         for i, (name, pos) in enumerate(
-            (("acid_valve_discrepancy", x.acid_valve_position), ("base_valve_discrepancy", x.base_valve_position))
+            (
+                ("acid_valve_discrepancy", x.acid_valve_position),
+                ("base_valve_discrepancy", x.base_valve_position),
+            )
         ):
             if math.isfinite(pos) and abs(pos - self._last_cmd[i]) > cfg.valve_discrepancy_pct:
                 self._disc[i] += dt

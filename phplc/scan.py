@@ -222,6 +222,30 @@ def _pid(out: Any) -> list[float | None] | None:
     return None if out is None else [_num(out.p), _num(out.i), _num(out.d), _num(out.output)]
 
 
+def output_fields(y: ControllerOutputs) -> dict[str, Any]:
+    """Everything the program computed in one scan, as recorded; ``replay --verify`` recomputes and compares it."""
+    st, sf, sp = y.strategy, y.safety, y.setpoint
+    return {
+        "sp": sp.value,
+        "sp_target": sp.target,
+        "fuzzy": _num(st.fuzzy_output),
+        "share": st.base_share,
+        "ff_share": _num(st.feedforward_share),
+        "acid_sp": _num(st.acid_flow_sp),
+        "base_sp": _num(st.base_flow_sp),
+        "acid_pid": _pid(st.acid_pid),
+        "base_pid": _pid(st.base_pid),
+        "ph_pid": _pid(st.ph_pid),
+        "conc": [_num(st.acid_conc_est), _num(st.base_conc_est)],
+        "holding": st.holding,
+        "acid_valve": sf.acid_valve,
+        "base_valve": sf.base_valve,
+        "mode": sf.mode.value,
+        "overridden": sf.overridden,
+        "alarms": list(sf.alarms),
+    }
+
+
 def scan_record(
     tick: Tick,
     x: ControllerInputs,
@@ -235,7 +259,6 @@ def scan_record(
     write_ok: bool,
 ) -> dict[str, Any]:
     """The /scan message: inputs as the program saw them, raw registers and quality, every output, timing."""
-    st, sf, sp = y.strategy, y.safety, y.setpoint
     op = x.operator
     return {
         "scan": tick.index,
@@ -268,23 +291,7 @@ def scan_record(
             for role, tag in bindings.items()
             if tag in values
         },
-        "sp": sp.value,
-        "sp_target": sp.target,
-        "fuzzy": _num(st.fuzzy_output),
-        "share": st.base_share,
-        "ff_share": _num(st.feedforward_share),
-        "acid_sp": _num(st.acid_flow_sp),
-        "base_sp": _num(st.base_flow_sp),
-        "acid_pid": _pid(st.acid_pid),
-        "base_pid": _pid(st.base_pid),
-        "ph_pid": _pid(st.ph_pid),
-        "conc": [_num(st.acid_conc_est), _num(st.base_conc_est)],
-        "holding": st.holding,
-        "acid_valve": sf.acid_valve,
-        "base_valve": sf.base_valve,
-        "mode": sf.mode.value,
-        "overridden": sf.overridden,
-        "alarms": list(sf.alarms),
+        **output_fields(y),
         "write_ok": write_ok,
     }
 
@@ -354,7 +361,7 @@ class ScanEngine:
         msg = {"t": t, "kind": kind, **fields}
         self.log.info(kind, t=t, **fields)
         if self.recorder is not None:
-            self.recorder.write("/events", int(round(t * 1e9)), msg)
+            self.recorder.write("/events", round(t * 1e9), msg)
 
     # -- one scan --------------------------------------------------------------------------------------------------
     def scan_once(self) -> dict[str, Any]:
@@ -403,7 +410,7 @@ class ScanEngine:
             write_ok=not failures,
         )
         if self.recorder is not None:
-            self.recorder.write("/scan", int(round(tick.t * 1e9)), rec)
+            self.recorder.write("/scan", round(tick.t * 1e9), rec)
         self._events(tick, y, read.comm_ok, read.failures + failures, sp_override, op)
         self.last_record = rec
         self.alarms = y.safety.alarms
@@ -457,14 +464,14 @@ class ScanEngine:
             stats = self.stats.summary()
             if self.recorder is not None:
                 stats["record_dropped"] = self.recorder.dropped
-                self.recorder.write("/stats", int(round(t * 1e9)), {"t": t, **stats})
+                self.recorder.write("/stats", round(t * 1e9), {"t": t, **stats})
             self.log.info("scan_stats", t=t, **stats)
 
     # -- the loop --------------------------------------------------------------------------------------------------
     def run(self, *, duration_s: float | None = None, stop: threading.Event | None = None) -> None:
         """Scan until ``stop`` is set or ``duration_s`` of scan time has passed."""
         stop = stop or threading.Event()
-        max_scans = None if duration_s is None else int(math.floor(duration_s / self.clock.period + 1e-9))
+        max_scans = None if duration_s is None else math.floor(duration_s / self.clock.period + 1e-9)
         self.clock.start()
         n = 0
         while not stop.is_set() and (max_scans is None or n < max_scans):

@@ -110,7 +110,10 @@ LOG_SCHEMA: dict[str, Any] = {
     "properties": {
         "timestamp": {
             "type": "object",
-            "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}},
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0},
+            },
             "required": ["sec", "nsec"],
         },
         "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal"},

@@ -100,9 +100,7 @@ class POnlyResult:
     @property
     def growth_ratio(self) -> float:
         """Late over early oscillation amplitude: ≈ 1 sustained, < 1 decaying, > 1 growing."""
-        return (
-            self.late_amplitude_pct / self.early_amplitude_pct if self.early_amplitude_pct > 0 else math.inf
-        )
+        return self.late_amplitude_pct / self.early_amplitude_pct if self.early_amplitude_pct > 0 else math.inf
 
 
 def _upward_crossings(t: np.ndarray, e: np.ndarray, arm: float) -> list[float]:
@@ -168,7 +166,7 @@ def relay_test(
 
     Hysteresis buys noise immunity at a price: the loop then oscillates where the process phase is
     −180° + asin(ε/a), not −180°, which biases Ku low and Pu high. On this plant's steep high-order dynamics
-    that bias is large (ε/a = 0.1 already costs ~10 % of Ku), so the default keeps ε/a ≈ 0.02 with a wide
+    that bias is large (ε/a ≈ 0.07 already costs ~10 % of Ku), so the default keeps ε/a ≈ 0.02 with a wide
     relay (d = 40 %, a ≈ 2.8 %) and ε = 0.05 % = 2.5 σ of the default transmitter noise: Ku reads ~3 % low.
     """
     lp, fl, rng_range, bias, rng = _setup(params, line, setpoint_pct, seed)
@@ -238,9 +236,7 @@ def p_only_test(
     amplitude over the third and fourth periods ("early") is compared with that over the last four ("late").
     """
     lp, fl, rng_range, bias, rng = _setup(params, line, setpoint_pct - kick_pct, seed)
-    bias = steady_state_command(
-        lp, (rng_range.low + setpoint_pct / 100.0 * rng_range.span) / lp.pump.max_flow_lpm
-    )
+    bias = steady_state_command(lp, (rng_range.low + setpoint_pct / 100.0 * rng_range.span) / lp.pump.max_flow_lpm)
     n = round(duration_s / dt)
     t = np.arange(n) * dt
     y = np.empty(n)

@@ -358,9 +358,7 @@ def _log_hydrogen_array(alpha: FloatArray, beta: FloatArray, c: _Derived) -> Flo
     raise ArithmeticError(f"[H+] solver did not converge for {idx.size} points")
 
 
-def _log_buffered_guess_array(
-    a: FloatArray, half_beta: FloatArray, m: FloatArray, k2: float, kw: float
-) -> FloatArray:
+def _log_buffered_guess_array(a: FloatArray, half_beta: FloatArray, m: FloatArray, k2: float, kw: float) -> FloatArray:
     """Array form of the scalar solver's buffered starting guess (same formulas, same rounding).
 
     Non-finite results (unused np.where branches, or extreme constants) are discarded by the caller.
@@ -405,9 +403,7 @@ def _log_hydrogen(
 
 
 @overload
-def hydrogen_ion(
-    alpha: float, beta: float, *, k1: float = ..., k2: float = ..., kw: float = ...
-) -> float: ...
+def hydrogen_ion(alpha: float, beta: float, *, k1: float = ..., k2: float = ..., kw: float = ...) -> float: ...
 @overload
 def hydrogen_ion(
     alpha: ArrayInput, beta: float | ArrayInput, *, k1: float = ..., k2: float = ..., kw: float = ...
@@ -446,9 +442,7 @@ def ph(
     alpha: ArrayInput, beta: float | ArrayInput, *, k1: float = ..., k2: float = ..., kw: float = ...
 ) -> FloatArray: ...
 @overload
-def ph(
-    alpha: float, beta: ArrayInput, *, k1: float = ..., k2: float = ..., kw: float = ...
-) -> FloatArray: ...
+def ph(alpha: float, beta: ArrayInput, *, k1: float = ..., k2: float = ..., kw: float = ...) -> FloatArray: ...
 def ph(
     alpha: float | ArrayInput,
     beta: float | ArrayInput,

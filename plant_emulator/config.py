@@ -41,7 +41,8 @@ class ServerSettings(BaseModel):
     realtime_tick_s: float = Field(0.05, gt=0, le=1.0, description="real-time mode: plant update period")
     seed: int = Field(1, ge=0, description="seed of the plant's noise generator")
     scenarios: list[str] = Field(
-        default_factory=list, description="scenario files, selectable by index over Modbus (relative to this file)"
+        default_factory=list,
+        description="scenario files, selectable by index over Modbus (relative to this file)",
     )
 
 

@@ -57,6 +57,8 @@ __all__ = [
     "SensorFaultState",
     "ValveStuckEvent",
     "apply_sensor_fault",
+    "check_feed_concentration",
+    "check_sensor",
     "fault_bit",
     "load_scenario",
 ]
@@ -113,7 +115,7 @@ def _check_line(line: str) -> Line:
     return line
 
 
-def _check_sensor(sensor: str) -> Sensor:
+def check_sensor(sensor: str) -> Sensor:
     if sensor not in SENSORS:
         raise ValueError(f"sensor must be one of {', '.join(SENSORS)}; got {sensor!r}")
     return sensor
@@ -129,9 +131,7 @@ def _check_mode_value(mode: SensorFault, value: float) -> None:
 def check_feed_concentration(mol_l: float) -> float:
     """A feed concentration the model accepts (finite, 0 … MAX_FEED_CONCENTRATION_MOL_L), else ValueError."""
     if not (0.0 <= mol_l <= MAX_FEED_CONCENTRATION_MOL_L):
-        raise ValueError(
-            f"feed concentration must be within 0–{MAX_FEED_CONCENTRATION_MOL_L} mol/L, got {mol_l!r}"
-        )
+        raise ValueError(f"feed concentration must be within 0–{MAX_FEED_CONCENTRATION_MOL_L} mol/L, got {mol_l!r}")
     return float(mol_l)
 
 
@@ -162,7 +162,7 @@ class FaultState:
         self.pump_tripped = dict.fromkeys(LINES, False)
 
     def set_sensor_fault(self, sensor: str, mode: SensorFault | int, value: float = 0.0) -> None:
-        s = _check_sensor(sensor)
+        s = check_sensor(sensor)
         m = SensorFault(mode)
         v = float(value)
         _check_mode_value(m, v)
@@ -250,9 +250,7 @@ class FeedStepPercentEvent(_Event):
 
     action: Literal["feed_step_percent"]
     line: Line
-    percent: float = Field(
-        ge=-100.0, le=1000.0, description="change relative to the nominal concentration, %"
-    )
+    percent: float = Field(ge=-100.0, le=1000.0, description="change relative to the nominal concentration, %")
 
 
 class SensorFaultEvent(_Event):
@@ -269,8 +267,7 @@ class SensorFaultEvent(_Event):
                 return SensorFault[v.strip().upper()]
             except KeyError:
                 raise ValueError(
-                    f"unknown sensor fault {v!r}; expected one of "
-                    f"{', '.join(m.name.lower() for m in SensorFault)}"
+                    f"unknown sensor fault {v!r}; expected one of {', '.join(m.name.lower() for m in SensorFault)}"
                 ) from None
         return v
 

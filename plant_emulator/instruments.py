@@ -1,4 +1,4 @@
-"""The plant's instruments (paper Table 1): exact first-order lags, 4–20 mA transmitters, conductivity model.
+"""The plant's instruments (paper Table 1): 4–20 mA transmitter ranges, the electrode lag, conductivity.
 
 Everything here is deterministic: noise enters as standard-normal draws passed in by the caller, which owns
 the one random generator and draws in a fixed order, so a seed reproduces a run bit for bit.
@@ -31,12 +31,10 @@ __all__ = [
     "ONSAGER_A",
     "ONSAGER_B",
     "Electrolyte",
-    "FirstOrderLag",
     "TransmitterRange",
     "concentration_from_conductivity",
     "conductivity_mscm",
     "default_kohlrausch_k",
-    "lag_step",
     "lag_step_ramp",
     "max_invertible_concentration",
 ]
@@ -142,29 +140,12 @@ def concentration_from_conductivity(
     return s * s
 
 
-def lag_step(y: float, u: float, decay: float) -> float:
-    """First-order lag y' = (u − y)/τ over a step with u constant, exact: decay = exp(−h/τ)."""
-    return u + (y - u) * decay
-
-
 def lag_step_ramp(y: float, u0: float, u1: float, h: float, tau: float, decay: float) -> float:
     """First-order lag over a step where u moves linearly from u0 to u1 (first-order hold), exact.
 
     y(h) = u1 − s·τ·(1 − e) + (y − u0)·e with slope s = (u1 − u0)/h and e = exp(−h/τ).
     """
     return u1 - (u1 - u0) * (tau / h) * (1.0 - decay) + (y - u0) * decay
-
-
-@dataclass(slots=True)
-class FirstOrderLag:
-    """A first-order lag's state (sensor element, transmitter damping); updates are exact for held inputs."""
-
-    tau_s: float
-    value: float
-
-    def step(self, u: float, h: float) -> float:
-        self.value = lag_step(self.value, u, math.exp(-h / self.tau_s))
-        return self.value
 
 
 @dataclass(frozen=True, slots=True)

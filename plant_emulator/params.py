@@ -71,24 +71,16 @@ class SimulationParams(_Params):
 
 
 class ChemistryParams(_Params):
-    k1: float = Field(
-        chemistry.K1_DEFAULT, gt=0.0, description="paper §4: first dissociation constant of H2SO4"
-    )
-    k2: float = Field(
-        chemistry.K2_DEFAULT, gt=0.0, description="paper §4: second dissociation constant of H2SO4"
-    )
+    k1: float = Field(chemistry.K1_DEFAULT, gt=0.0, description="paper §4: first dissociation constant of H2SO4")
+    k2: float = Field(chemistry.K2_DEFAULT, gt=0.0, description="paper §4: second dissociation constant of H2SO4")
     kw: float = Field(
         chemistry.KW_DEFAULT, gt=0.0, description="paper §4: ionic product of water (printed 1.0e14, a typo)"
     )
 
 
 class TankParams(_Params):
-    volume_l: float = Field(
-        2.5, gt=0.0, le=1000.0, description="assumed: bench-scale mixer VE220 (not given)"
-    )
-    initial_ph: float = Field(
-        3.0, gt=0.0, lt=14.0, description="paper §4, Fig. 5: the response starts at pH 3"
-    )
+    volume_l: float = Field(2.5, gt=0.0, le=1000.0, description="assumed: bench-scale mixer VE220 (not given)")
+    initial_ph: float = Field(3.0, gt=0.0, lt=14.0, description="paper §4, Fig. 5: the response starts at pH 3")
     initial_sulfate_mol_l: float = Field(
         0.0173,
         ge=0.0,
@@ -185,12 +177,8 @@ class LineParams(_Params):
 
 
 class PhMeterParams(_Params):
-    range_low_ph: float = Field(
-        0.0, ge=-2.0, le=16.0, description="assumed: 4 mA point of the pH transmitter"
-    )
-    range_high_ph: float = Field(
-        14.0, ge=-2.0, le=16.0, description="assumed: 20 mA point of the pH transmitter"
-    )
+    range_low_ph: float = Field(0.0, ge=-2.0, le=16.0, description="assumed: 4 mA point of the pH transmitter")
+    range_high_ph: float = Field(14.0, ge=-2.0, le=16.0, description="assumed: 20 mA point of the pH transmitter")
     tau_s: float = Field(
         5.0,
         gt=0.0,
@@ -217,9 +205,7 @@ class ConductivityMeterParams(_Params):
     )
     range_low_mscm: float = Field(0.0, ge=0.0, le=2000.0, description="assumed: 4 mA point")
     range_high_mscm: float = Field(50.0, gt=0.0, le=2000.0, description="assumed: 20 mA point")
-    tau_s: float = Field(
-        5.0, gt=0.0, le=1000.0, description="assumed: conductivity cell and transmitter damping"
-    )
+    tau_s: float = Field(5.0, gt=0.0, le=1000.0, description="assumed: conductivity cell and transmitter damping")
     noise_sd_mscm: float = Field(
         0.05, ge=0.0, le=100.0, description="assumed: typical reading noise of a process conductivity meter"
     )

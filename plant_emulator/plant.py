@@ -21,6 +21,7 @@ Randomness: one ``numpy.random.Generator(PCG64(seed))`` per plant, drawn once pe
 from __future__ import annotations
 
 import math
+import numbers
 from collections import deque
 from dataclasses import dataclass
 from typing import Final, Literal
@@ -45,6 +46,7 @@ from .faults import (
     ValveStuckEvent,
     apply_sensor_fault,
     check_feed_concentration,
+    check_sensor,
 )
 from .instruments import (
     LIMITING_MOLAR_CONDUCTIVITY,
@@ -391,10 +393,7 @@ class Plant:
         return c * (self._cond_l0[i] - self._cond_k[i] * math.sqrt(c))
 
     def _line(self, line: str) -> FeedLine:
-        try:
-            return self._lines[line]  # type: ignore[index]
-        except KeyError:
-            raise ValueError(f"line must be 'acid' or 'base', got {line!r}") from None
+        return self._lines[self._line_name(line)]
 
     # -- read-only state -------------------------------------------------------------------------------------
     @property
@@ -423,7 +422,7 @@ class Plant:
 
     def sensor_fault(self, sensor: str) -> SensorFaultState:
         """The active fault of ``sensor`` (a copy)."""
-        f = self._faults.sensors[sensor]  # type: ignore[index]
+        f = self._faults.sensors[check_sensor(sensor)]
         return SensorFaultState(f.mode, f.value)
 
     @staticmethod
@@ -436,7 +435,7 @@ class Plant:
     def command_valve(self, line: Line, percent: float) -> None:
         """Set a valve command (0–100 %); ValueError if non-finite or out of range (nothing changes then)."""
         v = self._line(line)
-        if isinstance(percent, bool) or not isinstance(percent, int | float):
+        if isinstance(percent, bool) or not isinstance(percent, numbers.Real):
             raise ValueError(f"valve command must be a number, got {percent!r}")
         p = float(percent)
         if not (0.0 <= p <= 100.0):
@@ -484,9 +483,7 @@ class Plant:
         """
         for ev in scenario.events:
             if isinstance(ev, FeedStepPercentEvent):
-                check_feed_concentration(
-                    self._faults.nominal_feed_mol_l[ev.line] * (1.0 + ev.percent / 100.0)
-                )
+                check_feed_concentration(self._faults.nominal_feed_mol_l[ev.line] * (1.0 + ev.percent / 100.0))
         self._events = scenario.events
         self._next_event = 0
 
@@ -544,9 +541,7 @@ class Plant:
             if since_ph == per_ph or i == n - 1:
                 ph1 = self._ph(alpha, beta)
                 span = since_ph * h
-                electrode = lag_step_ramp(
-                    electrode, ph0, ph1, span, self._ph_tau, math.exp(-span / self._ph_tau)
-                )
+                electrode = lag_step_ramp(electrode, ph0, ph1, span, self._ph_tau, math.exp(-span / self._ph_tau))
                 ph0 = ph1
                 since_ph = 0
         self._alpha, self._beta = alpha, beta

@@ -39,7 +39,7 @@ class DType(StrEnum):
     UINT32 = "uint32"
 
     @property
-    def count(self) -> int:
+    def registers(self) -> int:
         """Registers occupied by one value."""
         return 2 if self in (DType.FLOAT32, DType.INT32, DType.UINT32) else 1
 
@@ -89,7 +89,7 @@ class RegisterSpec:
 
     @property
     def count(self) -> int:
-        return self.dtype.count
+        return self.dtype.registers
 
     @property
     def slot_count(self) -> int:
@@ -155,9 +155,7 @@ def _inp(name: str, address: int, dtype: DType, units: str, description: str, sc
     return RegisterSpec(name, Table.INPUT, address, dtype, units, description, scale=scale)
 
 
-def _hold(
-    name: str, address: int, dtype: DType, units: str, description: str, lo: float, hi: float
-) -> RegisterSpec:
+def _hold(name: str, address: int, dtype: DType, units: str, description: str, lo: float, hi: float) -> RegisterSpec:
     return RegisterSpec(name, Table.HOLDING, address, dtype, units, description, minimum=lo, maximum=hi)
 
 
@@ -183,7 +181,13 @@ DEFAULT_MAP: tuple[RegisterSpec, ...] = (
     _inp("base_valve_position", 12, F32, "%", "CV210 stem position feedback"),
     _inp("plant_time", 14, U32, "s", "emulator plant time", scale=0.001),
     _inp("step_count", 16, U32, "1", "lockstep steps taken since start"),
-    _inp("status", 18, U16, "bits", "bit0 lockstep, bit1 acid pump on, bit2 base pump on, bit3 fault, bit4 scenario"),
+    _inp(
+        "status",
+        18,
+        U16,
+        "bits",
+        "bit0 lockstep, bit1 acid pump on, bit2 base pump on, bit3 fault, bit4 scenario",
+    ),
     _inp("fault_bits", 19, U16, "bits", "active faults, one bit each (see plant_emulator.faults)"),
     _inp("true_ph", 20, F32, "pH", "diagnostic: noise-free pH of the tank (not an instrument)"),
     _hold("acid_valve_cmd", 0, F32, "%", "CV200 valve command", 0.0, 100.0),
@@ -197,14 +201,30 @@ DEFAULT_MAP: tuple[RegisterSpec, ...] = (
         for k, sensor in enumerate(FAULTABLE_SENSORS)
         for spec in (
             _hold(f"{sensor}_fault_mode", 20 + 3 * k, U16, "enum", f"test control: {sensor} fault mode", 0, 6),
-            _hold(f"{sensor}_fault_value", 21 + 3 * k, F32, "eng", f"test control: {sensor} fault value", -1e6, 1e6),
+            _hold(
+                f"{sensor}_fault_value",
+                21 + 3 * k,
+                F32,
+                "eng",
+                f"test control: {sensor} fault value",
+                -1e6,
+                1e6,
+            ),
         )
     ),
     _hold("acid_valve_stuck", 40, U16, "bool", "test control: CV200 stem stuck", 0, 1),
     _hold("base_valve_stuck", 41, U16, "bool", "test control: CV210 stem stuck", 0, 1),
     _hold("acid_pump_trip", 42, U16, "bool", "test control: P200 tripped", 0, 1),
     _hold("base_pump_trip", 43, U16, "bool", "test control: P210 tripped", 0, 1),
-    _hold("scenario_select", 44, U16, "index", "test control: 0 none, k starts the k-th configured scenario", 0, 64),
+    _hold(
+        "scenario_select",
+        44,
+        U16,
+        "index",
+        "test control: 0 none, k starts the k-th configured scenario",
+        0,
+        64,
+    ),
     _hold("clear_faults", 45, U16, "bool", "test control: write 1 to clear every fault (reads back 0)", 0, 1),
 )
 

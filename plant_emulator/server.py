@@ -226,7 +226,8 @@ class EmulatorDevice:
                 raise WriteRejected(ExcCodes.ILLEGAL_ADDRESS, f"holding register {a} is not mapped")
             if spec.address < address or spec.address + spec.count > end:
                 raise WriteRejected(
-                    ExcCodes.ILLEGAL_ADDRESS, f"write {address}..{end - 1} splits {spec.name} ({spec.count} registers)"
+                    ExcCodes.ILLEGAL_ADDRESS,
+                    f"write {address}..{end - 1} splits {spec.name} ({spec.count} registers)",
                 )
             if not touched or touched[-1] is not spec:
                 touched.append(spec)
@@ -324,7 +325,9 @@ class EmulatorServer:
 
     async def start(self) -> None:
         self._server = ModbusTcpServer(
-            context=[self.device.sim_device()], address=(self.host, self.port), trace_pdu=self.device.trace_pdu
+            context=[self.device.sim_device()],
+            address=(self.host, self.port),
+            trace_pdu=self.device.trace_pdu,
         )
         await self._server.serve_forever(background=True)
         self.port = self.bound_port
@@ -360,7 +363,7 @@ class EmulatorServer:
                 await self._clock
             self._clock = None
         if self._server is not None:
-            await self._server.shutdown()
+            await self._server.shutdown()  # type: ignore[no-untyped-call]
             self._server = None
         self.log.info("emulator_stopped", steps=self.device.counters.steps)
 

@@ -77,9 +77,9 @@ def rel_err_h(h: float, alpha: float, beta: float, **k: float) -> float:
 
 
 def steep_points() -> list[tuple[float, float]]:
-    return [
-        (a, 2.0 * a * (1.0 + sign * d)) for a in STEEP_ALPHAS for d in STEEP_OFFSETS for sign in (1.0, -1.0)
-    ] + [(a, 2.0 * a) for a in STEEP_ALPHAS]
+    return [(a, 2.0 * a * (1.0 + sign * d)) for a in STEEP_ALPHAS for d in STEEP_OFFSETS for sign in (1.0, -1.0)] + [
+        (a, 2.0 * a) for a in STEEP_ALPHAS
+    ]
 
 
 GRID_VALUES = (0.0, 1e-300, 1e-12, 1e-9, 1e-7, 1e-5, 1e-3, 0.026, 0.052, 0.104, 0.5, 1.0, 10.0, 1e3, 1e6)
@@ -147,9 +147,7 @@ def test_custom_constants_match_reference() -> None:
     for alpha, beta in [(0.03, 0.0), (0.03, 0.06), (0.03, 0.06 * (1 + 1e-4)), (0.0, 0.01)]:
         assert rel_err_h(hydrogen_ion(alpha, beta, **k), alpha, beta, **k) <= 1e-13
     c = AcidBaseConstants(k1=2.0e2, k2=1.0e-2, kw=10**-13.6)
-    assert ph(0.03, 0.06, k1=c.k1, k2=c.k2, kw=c.kw) == pytest.approx(
-        reference_ph(0.03, 0.06, **k), abs=1e-12
-    )
+    assert ph(0.03, 0.06, k1=c.k1, k2=c.k2, kw=c.kw) == pytest.approx(reference_ph(0.03, 0.06, **k), abs=1e-12)
 
 
 # --- chemistry facts --------------------------------------------------------------------------------------
@@ -286,9 +284,9 @@ def test_ph_range_for_unit_concentrations(alpha: float, beta: float) -> None:
 pairs = st.lists(
     st.one_of(
         st.tuples(conc, conc),
-        st.tuples(
-            st.floats(min_value=1e-8, max_value=10.0), near_equivalence.map(lambda d: 2.0 * (1.0 + d))
-        ).map(lambda t: (t[0], t[0] * t[1])),
+        st.tuples(st.floats(min_value=1e-8, max_value=10.0), near_equivalence.map(lambda d: 2.0 * (1.0 + d))).map(
+            lambda t: (t[0], t[0] * t[1])
+        ),
         st.tuples(
             st.floats(min_value=0.0, max_value=1e308, allow_nan=False, allow_infinity=False),
             st.floats(min_value=0.0, max_value=1e308, allow_nan=False, allow_infinity=False),

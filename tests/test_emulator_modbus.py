@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -206,14 +207,16 @@ def test_fault_registers_reach_the_plant(make_emulator: EmulatorFactory) -> None
 
 def test_malformed_frames_and_dropped_clients_do_not_stop_the_server(make_emulator: EmulatorFactory) -> None:
     emu = make_emulator(lockstep=True)
-    for payload in (b"\x00\x01\x00\x00\x00\x06\x01\x63\x00\x00\x00\x01", b"garbage" * 50, b"\x00\x01\x00\x00\xff\xff"):
+    for payload in (
+        b"\x00\x01\x00\x00\x00\x06\x01\x63\x00\x00\x00\x01",
+        b"garbage" * 50,
+        b"\x00\x01\x00\x00\xff\xff",
+    ):
         with socket.create_connection(("127.0.0.1", emu.port), timeout=2) as s:
             s.sendall(payload)
             s.settimeout(0.3)
-            try:
+            with contextlib.suppress(TimeoutError):
                 s.recv(256)
-            except TimeoutError:
-                pass
     s = socket.create_connection(("127.0.0.1", emu.port), timeout=2)
     s.close()  # dropped without a request
     c = client(emu.port)
@@ -242,7 +245,17 @@ def test_registers_json_cli_lists_the_map() -> None:
 def test_serve_cli_lockstep_and_sigterm(tmp_path: Path) -> None:
     port_file = tmp_path / "port"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "plant_emulator.cli", "serve", "--lockstep", "--port", "0", "--port-file", str(port_file)],
+        [
+            sys.executable,
+            "-m",
+            "plant_emulator.cli",
+            "serve",
+            "--lockstep",
+            "--port",
+            "0",
+            "--port-file",
+            str(port_file),
+        ],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

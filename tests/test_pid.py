@@ -284,10 +284,7 @@ def test_track_makes_override_bumpless() -> None:
 def test_state_snapshot_replays_bit_for_bit() -> None:
     rng = np.random.default_rng(7)
     pid = Pid(rate_limit=20.0)
-    inputs = [
-        (float(rng.uniform(0, 10)), float(rng.uniform(0, 10)), float(rng.uniform(0.05, 0.2)))
-        for _ in range(200)
-    ]
+    inputs = [(float(rng.uniform(0, 10)), float(rng.uniform(0, 10)), float(rng.uniform(0.05, 0.2))) for _ in range(200)]
     for r, y, dt in inputs[:100]:
         pid.step(r, y, dt)
     snap = pid.state

@@ -76,8 +76,8 @@ def test_every_value_has_a_source_note_and_the_toml_carries_it() -> None:
     for key, field in _walk(PlantParams.default()):
         desc = field.description  # type: ignore[attr-defined]
         assert desc, f"{key} has no description"
-        head = " ".join(desc.split()[:6])
-        assert head in flat, f"{key}: its note {head!r} is missing from config/plant.toml"
+        note = " ".join(desc.split())
+        assert note in flat, f"{key}: its note {note!r} is missing from config/plant.toml"
 
 
 def test_load_reports_every_problem_with_key_path_and_file(tmp_path: Path) -> None:
@@ -365,9 +365,7 @@ def test_meters_read_the_feed_tanks() -> None:
 
 def test_electrode_lag_with_linear_input_is_exact() -> None:
     tau, h, y0, u0, u1 = 5.0, 0.7, 3.0, 3.5, 4.1
-    sol = solve_ivp(
-        lambda t, y: [(u0 + (u1 - u0) * t / h - y[0]) / tau], (0.0, h), [y0], rtol=1e-12, atol=1e-14
-    )
+    sol = solve_ivp(lambda t, y: [(u0 + (u1 - u0) * t / h - y[0]) / tau], (0.0, h), [y0], rtol=1e-12, atol=1e-14)
     assert lag_step_ramp(y0, u0, u1, h, tau, math.exp(-h / tau)) == pytest.approx(sol.y[0, -1], rel=1e-10)
 
 

@@ -111,9 +111,7 @@ def _expected(message: dict[str, Any]) -> dict[str, Any]:
 
 
 def _recorder(directory: Path, channels: list[Channel] = CHANNELS, **kw: Any) -> Recorder:
-    return Recorder(
-        RecorderSettings(directory=directory, **kw), channels, metadata=METADATA, attachments=ATTACHMENTS
-    )
+    return Recorder(RecorderSettings(directory=directory, **kw), channels, metadata=METADATA, attachments=ATTACHMENTS)
 
 
 def _child_env() -> dict[str, str]:
@@ -151,9 +149,7 @@ def test_round_trip_is_bit_exact_schema_valid_and_standard(tmp_path: Path) -> No
     for m in got:
         validators[m.topic].validate(m.data)
     for topic in ("/scan", "/events", "/stats"):  # per-topic sequence numbers without gaps
-        assert [m.sequence for m in got if m.topic == topic] == list(
-            range(sum(t == topic for t, _, _ in sent))
-        )
+        assert [m.sequence for m in got if m.topic == topic] == list(range(sum(t == topic for t, _, _ in sent)))
     assert [m.topic for m in iter_messages(path, topics="/events")] == ["/events"] * 6
 
     with open(path, "rb") as f:

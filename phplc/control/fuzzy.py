@@ -69,9 +69,7 @@ class MembershipFunction:
         object.__setattr__(self, "params", params)
         expected = _PARAM_COUNT[self.kind]
         if len(params) != expected:
-            raise ValueError(
-                f"set {self.name!r}: a {self.kind} takes {expected} parameters, got {len(params)}"
-            )
+            raise ValueError(f"set {self.name!r}: a {self.kind} takes {expected} parameters, got {len(params)}")
         if not all(math.isfinite(p) for p in params):
             raise ValueError(f"set {self.name!r}: parameters must be finite, got {params}")
         if any(p1 > p2 for p1, p2 in pairwise(params)):
@@ -161,8 +159,7 @@ class FuzzyVariable:
             a, d = mf.support
             if d <= lo or a >= hi:
                 raise ValueError(
-                    f"variable {self.name!r}: set {mf.name!r} support [{a}, {d}] lies outside the universe "
-                    f"[{lo}, {hi}]"
+                    f"variable {self.name!r}: set {mf.name!r} support [{a}, {d}] lies outside the universe [{lo}, {hi}]"
                 )
 
     def get(self, name: str) -> MembershipFunction:
@@ -231,8 +228,7 @@ class MamdaniSISO:
         for i, rule in enumerate(self.rules, start=1):
             if rule.if_set not in in_names:
                 raise ValueError(
-                    f"rule {i}: unknown input set {rule.if_set!r} (input {self.input.name!r} has "
-                    f"{sorted(in_names)})"
+                    f"rule {i}: unknown input set {rule.if_set!r} (input {self.input.name!r} has {sorted(in_names)})"
                 )
             if rule.then_set not in out_names:
                 raise ValueError(
@@ -250,8 +246,7 @@ class MamdaniSISO:
         if gaps:
             unused = [mf.name for mf in self.input.sets if mf.name not in used]
             raise ValueError(
-                f"input {self.input.name!r}: no rule fires on {_fmt_intervals(gaps)} (sets without a rule: "
-                f"{unused})"
+                f"input {self.input.name!r}: no rule fires on {_fmt_intervals(gaps)} (sets without a rule: {unused})"
             )
         out_index = {mf.name: k for k, mf in enumerate(self.output.sets)}
         compiled = tuple((self.input.get(r.if_set), out_index[r.then_set]) for r in self.rules)
@@ -272,9 +267,7 @@ class MamdaniSISO:
         fired = self.firing(e)
         if not fired:
             return 0.0  # unreachable after the coverage check; kept so a zero-area case cannot divide by zero
-        area, moment = _aggregate_integrals(
-            tuple(mf.clipped_segments(h) for mf, h in fired), self.output.universe
-        )
+        area, moment = _aggregate_integrals(tuple(mf.clipped_segments(h) for mf, h in fired), self.output.universe)
         return moment / area if area > 0.0 else 0.0
 
     def _clamp(self, e: float) -> float:
@@ -297,9 +290,7 @@ def _value_on(segments: Sequence[_Segment], p: float, q: float) -> tuple[float, 
     return 0.0, 0.0
 
 
-def _aggregate_integrals(
-    functions: Sequence[Sequence[_Segment]], universe: tuple[float, float]
-) -> tuple[float, float]:
+def _aggregate_integrals(functions: Sequence[Sequence[_Segment]], universe: tuple[float, float]) -> tuple[float, float]:
     """Area and first moment of ``max_i f_i`` over ``universe``, exactly, for piecewise-linear ``f_i ≥ 0``.
 
     Between consecutive breakpoints of all the ``f_i`` each one is linear, so the max is linear between the
@@ -427,9 +418,7 @@ class FuzzyBlock:
         self.table = table
 
     @classmethod
-    def from_controller(
-        cls, controller: MamdaniSISO, points: int = 2001, tolerance: float = 1e-3
-    ) -> FuzzyBlock:
+    def from_controller(cls, controller: MamdaniSISO, points: int = 2001, tolerance: float = 1e-3) -> FuzzyBlock:
         """Build the lookup table for ``controller`` (full inference at every node, done once at start-up)."""
         return cls(FuzzyTable(controller, points, tolerance))
 

@@ -204,9 +204,7 @@ class Pid:
             if ki == 0.0:
                 tracking_time = math.inf  # no integral action, nothing to wind up
             elif kp == 0.0:
-                raise ValueError(
-                    "PID with kp == 0 and ki > 0 needs an explicit tracking_time (Ti = Kp/Ki = 0)"
-                )
+                raise ValueError("PID with kp == 0 and ki > 0 needs an explicit tracking_time (Ti = Kp/Ki = 0)")
             elif kd == 0.0:
                 tracking_time = kp / ki  # Ti
             else:
@@ -319,9 +317,7 @@ class Pid:
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"PID dt must be positive and finite, got {dt!r}")
         if not (math.isfinite(setpoint) and math.isfinite(measurement)):
-            raise ValueError(
-                f"PID setpoint and measurement must be finite, got {setpoint!r}, {measurement!r}"
-            )
+            raise ValueError(f"PID setpoint and measurement must be finite, got {setpoint!r}, {measurement!r}")
         r = setpoint
         y = measurement
         p = self.kp * (self.b * r - y)

@@ -76,12 +76,12 @@ def excess_base(ph: float) -> float:
     For a strong acid–strong base mix it is linear in the reagent ratio, which makes the loop linear where the pH
     scale is not; near pH 7 sulfate's weak-base reaction adds a small error that the fuzzy trim removes.
     """
-    return 10.0 ** (ph - 14.0) - 10.0 ** (-ph)
+    return float(10.0 ** (ph - 14.0) - 10.0 ** (-ph))
 
 
 def titration_slope(ph: float, excess_per_share: float) -> float:
     """Base share change per pH unit at ``ph`` on the strong acid–base titration curve: d(share)/d(pH)."""
-    return LN10 * (10.0 ** (ph - 14.0) + 10.0 ** (-ph)) / excess_per_share
+    return float(LN10 * (10.0 ** (ph - 14.0) + 10.0 ** (-ph)) / excess_per_share)
 
 
 def kohlrausch_concentration(cell: ConductivityCell, kappa: float) -> float:
@@ -145,7 +145,14 @@ class ShareLoop:
         self.trim = 0.0
 
     def step(
-        self, u: float, ph: float, setpoint: float, base: float, excess_per_share: float, dt: float, hold: bool
+        self,
+        u: float,
+        ph: float,
+        setpoint: float,
+        base: float,
+        excess_per_share: float,
+        dt: float,
+        hold: bool,
     ) -> float:
         """``hold``: the flows do not follow their setpoints (start-up, saturation): do not integrate."""
         cfg = self.cfg
@@ -153,10 +160,7 @@ class ShareLoop:
         p = (cfg.proportional_gain * (x_sp - excess_base(ph)) + x_sp) / excess_per_share
         e = setpoint - ph
         x = excess_base(ph)
-        if abs(e) > 1e-6:
-            g = (x_sp - x) / (excess_per_share * e)
-        else:
-            g = titration_slope(setpoint, excess_per_share)
+        g = (x_sp - x) / (excess_per_share * e) if abs(e) > 1e-06 else titration_slope(setpoint, excess_per_share)
         trim = self.trim if hold else self.trim + cfg.trim_rate * (u / 100.0) * g * dt
         # Anti-windup: the trim may not hold the share beyond its limits.
         trim = min(max(trim, cfg.share_min - base - p), cfg.share_max - base - p)
@@ -224,9 +228,7 @@ class Strategy:
                 self._share = ph_out.output
             else:
                 u = self.fuzzy.step(setpoint - x.ph).output
-                self._share = self.loop.step(
-                    u, x.ph, setpoint, base, excess_per_share, dt, self._flows_off_setpoint(x)
-                )
+                self._share = self.loop.step(u, x.ph, setpoint, base, excess_per_share, dt, self._flows_off_setpoint(x))
         share = self._share
         f_tot = h.total_flow
         acid_sp, base_sp = (1.0 - share) * f_tot, share * f_tot

@@ -19,7 +19,17 @@ from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
 from ..config import Config, Device, Tag
-from .tags import BAD_COMM, Block, Quality, StaleDetector, TagValue, bad_block, coalesce, decode_block, write_blocks
+from .tags import (
+    BAD_COMM,
+    Block,
+    Quality,
+    StaleDetector,
+    TagValue,
+    bad_block,
+    coalesce,
+    decode_block,
+    write_blocks,
+)
 
 logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # pymodbus logs every failed connect; we log our own
 
@@ -61,13 +71,16 @@ class DeviceLink:
             self._up.wait(wait_s)
         return self.up
 
+    def wait_up(self, timeout_s: float) -> bool:
+        return self._up.wait(timeout_s)
+
     def close(self) -> None:
         self._stop.set()
         self._wake.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5)
         self._up.clear()
-        self.client.close()
+        self.client.close()  # type: ignore[no-untyped-call]
 
     def _reconnect_loop(self) -> None:
         delay = self.device.reconnect_min_s
@@ -79,7 +92,7 @@ class DeviceLink:
             if self._up.is_set():
                 self._wake.clear()
                 continue
-            if self.client.connect():
+            if self.client.connect():  # type: ignore[no-untyped-call]
                 self._up.set()
                 self._wake.clear()
                 if not first:
@@ -102,7 +115,7 @@ class DeviceLink:
             self.stats.timeouts += 1
         # A late answer would confuse the next transaction: drop the connection and reconnect off the scan.
         self._up.clear()
-        self.client.close()
+        self.client.close()  # type: ignore[no-untyped-call]
         self._wake.set()
         self.log.warning("device_link_down", reason=why)
         return quality
@@ -172,7 +185,7 @@ class TagIO:
             link.start()
         ok = True
         for link in self.links.values():
-            ok = link._up.wait(max(0.0, deadline - time.monotonic())) and ok
+            ok = link.wait_up(max(0.0, deadline - time.monotonic())) and ok
         return ok
 
     def close(self) -> None:
