@@ -97,6 +97,8 @@ class Tag(Model):
     def _range(self) -> Tag:
         if self.valid_min is not None and self.valid_max is not None and self.valid_min >= self.valid_max:
             raise ValueError(f"valid_min {self.valid_min} must be below valid_max {self.valid_max}")
+        if self.address + self.count > 65536:
+            raise ValueError(f"a {self.type} at address {self.address} runs past the last register 65535")
         return self
 
 
@@ -235,6 +237,12 @@ class HybridConfig(Model):
     trim_rate: float = Field(
         0.003, ge=0, description="fuzzy velocity trim: pH/s of correction demanded at a fuzzy output of 100"
     )
+    trim_band: float = Field(
+        1.0,
+        gt=0,
+        description="the trim integrates only while |pH error| is below this (Table 3's mid sets, −1…1): "
+        "far from the setpoint the characterized path alone acts, so the trim does not wind up",
+    )
     trim_hold_flow_error: float = Field(
         0.05,
         gt=0,
@@ -312,6 +320,8 @@ class SetpointConfig(Model):
     def _limits(self) -> SetpointConfig:
         if self.min >= self.max:
             raise ValueError(f"min {self.min} must be below max {self.max}")
+        if not math.isfinite(self.value):  # a NaN setpoint would reach the fuzzy block and stop the scan
+            raise ValueError(f"value must be finite, got {self.value}")
         return self
 
 

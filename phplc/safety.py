@@ -71,6 +71,8 @@ class Safety:
         self._bad = 0
         self._good = 0
         self._active: set[str] = set()
+        # Clamped like every output: the initial values come from PID limits, which need not be 0–100 %.
+        initial = (_valve(initial[0], 0.0), _valve(initial[1], 0.0))
         self._manual = initial
         self._last_cmd = initial
         self._disc = [0.0, 0.0]
@@ -93,12 +95,8 @@ class Safety:
             self._good = 0
 
         if op is not None:
-            if op.manual_acid_valve is not None or op.manual_base_valve is not None:
-                a, b = self._manual
-                self._manual = (
-                    a if op.manual_acid_valve is None else _valve(op.manual_acid_valve, a),
-                    b if op.manual_base_valve is None else _valve(op.manual_base_valve, b),
-                )
+            # The mode first: entering MANUAL holds what the valves have, and manual values sent in the same
+            # request then apply on top instead of being overwritten by the hold.
             if op.mode in (Mode.AUTO, Mode.MANUAL):
                 if self._mode is Mode.FAILSAFE:
                     self._resume = op.mode
@@ -106,14 +104,23 @@ class Safety:
                     if op.mode is Mode.MANUAL and self._mode is Mode.AUTO:
                         self._manual = self._last_cmd  # bumpless into MANUAL: hold what the valves have
                     self._mode = op.mode
+            if op.manual_acid_valve is not None or op.manual_base_valve is not None:
+                a, b = self._manual
+                self._manual = (
+                    a if op.manual_acid_valve is None else _valve(op.manual_acid_valve, a),
+                    b if op.manual_base_valve is None else _valve(op.manual_base_valve, b),
+                )
 
+        safe = (cfg.safe_acid_valve, cfg.safe_base_valve)
         if self._mode is not Mode.FAILSAFE and self._bad >= cfg.comm_loss_scans:
             self._resume = self._mode
             self._mode = Mode.FAILSAFE
+            # A return to MANUAL (resumed, or requested meanwhile) holds the safe positions, not a stale
+            # pre-trip manual value the valves would otherwise jump to when communication comes back.
+            self._manual = safe
         elif self._mode is Mode.FAILSAFE and self._good >= cfg.recover_scans:
             self._mode = self._resume
 
-        safe = (cfg.safe_acid_valve, cfg.safe_base_valve)
         if self._mode is Mode.FAILSAFE:
             out = safe
         elif self._mode is Mode.MANUAL:
@@ -148,7 +155,8 @@ class Safety:
                 self._disc[i] += dt
             else:
                 self._disc[i] = 0.0
-            if self._disc[i] >= cfg.valve_discrepancy_s:
+            # Tolerance: dt summed over a few hundred scans falls short of the exact time by rounding.
+            if self._disc[i] >= cfg.valve_discrepancy_s * (1.0 - 1e-9):
                 alarms.add(name)
 
         raised = tuple(sorted(alarms - self._active))

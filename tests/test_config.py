@@ -132,7 +132,9 @@ CLI_CASES = [
 
 
 @pytest.mark.parametrize(("label", "old", "new", "needle"), CLI_CASES, ids=[c[0] for c in CLI_CASES])
-def test_check_config_cli_exit_2_one_line_per_error(tmp_path: Path, label: str, old: str, new: str, needle: str) -> None:
+def test_check_config_cli_exit_2_one_line_per_error(
+    tmp_path: Path, label: str, old: str, new: str, needle: str
+) -> None:
     text = EMULATOR_TOML.read_text()
     assert old in text
     path = tmp_path / "bad.toml"

@@ -340,8 +340,12 @@ class Pid:
             integral = out - p - d  # tracks the output, so the components add up to what is sent
             saturated = out != target
         elif self._pending:
-            out = last  # bumpless: the first scan after MANUAL or an override repeats the actual output
-            integral = out - p - d
+            # Bumpless: the first scan after MANUAL or an override repeats the actual output. The derivative
+            # restarts from this scan: a measurement jump across the hand-over (a restarted device, a long
+            # outage) would otherwise be absorbed into the integral and take many scans to wind out.
+            out = last
+            d = 0.0
+            integral = out - p
             saturated = False
         else:
             integral = self._integral + dt * self.ki * (r - y)

@@ -21,10 +21,12 @@ class SetpointOutput:
 class SetpointBlock:
     """Program → clamp → rate limit. An operator value replaces the program until the next schedule step."""
 
-    __slots__ = ("_cfg", "_last", "_override", "_override_since")
+    __slots__ = ("_cfg", "_last", "_override", "_override_since", "_schedule")
 
     def __init__(self, cfg: SetpointConfig) -> None:
         self._cfg = cfg
+        # In time order (stable: of equal times the later entry wins): the config does not require a sorted list.
+        self._schedule = sorted(cfg.schedule, key=lambda s: s.at_s)
         self._last: float | None = None
         self._override: float | None = None
         self._override_since = -math.inf
@@ -36,7 +38,7 @@ class SetpointBlock:
         if cfg.square is not None and t >= cfg.square.start_s:
             phase = ((t - cfg.square.start_s) % cfg.square.period_s) / cfg.square.period_s
             value = cfg.square.high if phase < 0.5 else cfg.square.low
-        for step in cfg.schedule:
+        for step in self._schedule:
             if t >= step.at_s:
                 value = step.ph
         return value

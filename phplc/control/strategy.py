@@ -74,7 +74,9 @@ def excess_base(ph: float) -> float:
     """The titration characterizer: excess strong base [OH⁻] − [H⁺] (mol/L) of a solution at ``ph``.
 
     For a strong acid–strong base mix it is linear in the reagent ratio, which makes the loop linear where the pH
-    scale is not; near pH 7 sulfate's weak-base reaction adds a small error that the fuzzy trim removes.
+    scale is not. Sulfate is not quite that: on the alkaline side the match is exact to ~1e-5 above pH 9, but below
+    pH 6 part of the acid is buffered as HSO4⁻, so the true excess acid is larger by [HSO4⁻] ≈ α·h/(K2 + h)
+    (about 2.4× at the nominal operating point, ~0.4 pH); the fuzzy trim removes the resulting offset.
     """
     return float(10.0 ** (ph - 14.0) - 10.0 ** (-ph))
 
@@ -88,6 +90,8 @@ def kohlrausch_concentration(cell: ConductivityCell, kappa: float) -> float:
     """Invert κ = c·(Λ0 − K·√c) for c (mol/L) by Newton's method on √c; NaN if κ is not usable."""
     if not (math.isfinite(kappa) and kappa >= 0.0):
         return NAN
+    if kappa == 0.0:  # water: Newton's derivative vanishes at s = 0, but the answer is known
+        return 0.0
     if cell.kohlrausch_k == 0.0:
         return kappa / cell.lambda0
     s = math.sqrt(kappa / cell.lambda0)  # √c from the dilute limit
@@ -154,16 +158,27 @@ class ShareLoop:
         dt: float,
         hold: bool,
     ) -> float:
-        """``hold``: the flows do not follow their setpoints (start-up, saturation): do not integrate."""
+        """``hold``: the flows do not follow their setpoints (start-up, saturation, override): do not integrate.
+        Nor does the trim integrate outside ``trim_band``: once the tank is neutral, history does not matter (the
+        invariants are linear), so what the trim must learn is only the model's error near the setpoint."""
         cfg = self.cfg
+        # The characterizer lives on the aqueous pH scale; a garbled but finite reading must not overflow 10**pH.
+        ph = min(max(ph, 0.0), 14.0)
         x_sp = excess_base(setpoint)
-        p = (cfg.proportional_gain * (x_sp - excess_base(ph)) + x_sp) / excess_per_share
-        e = setpoint - ph
         x = excess_base(ph)
+        p = (cfg.proportional_gain * (x_sp - x) + x_sp) / excess_per_share
+        e = setpoint - ph
         g = (x_sp - x) / (excess_per_share * e) if abs(e) > 1e-06 else titration_slope(setpoint, excess_per_share)
-        trim = self.trim if hold else self.trim + cfg.trim_rate * (u / 100.0) * g * dt
-        # Anti-windup: the trim may not hold the share beyond its limits.
-        trim = min(max(trim, cfg.share_min - base - p), cfg.share_max - base - p)
+        hold = hold or abs(e) >= cfg.trim_band
+        old = self.trim
+        trim = old if hold else old + cfg.trim_rate * (u / 100.0) * g * dt
+        # Anti-windup: integrating may not push the share beyond its limits, but the clamp never moves the trim to
+        # cancel a saturated proportional path (after a visit to pH 12.7 that left a trim holding the share at its
+        # limit back at the setpoint, for the hours the slow integral needs to unwind it).
+        trim = min(max(trim, min(cfg.share_min - base - p, old)), max(cfg.share_max - base - p, old))
+        # Nor may the trim alone ask for a share beyond the limits at zero error.
+        p0 = x_sp / excess_per_share
+        trim = min(max(trim, cfg.share_min - base - p0), cfg.share_max - base - p0)
         self.trim = trim
         return min(max(base + trim + p, cfg.share_min), cfg.share_max)
 
@@ -223,12 +238,16 @@ class Strategy:
         ph_out: PidOutput | None = None
         holding = not math.isfinite(x.ph)
         if not holding:
+            # While safety overrides the valves the share reaches no valve: integrating it would wind up.
             if self.kind == "pid":
+                if applied is not None:
+                    self.ph_pid.track(self._share)  # hold the share, re-seed the integral for a bumpless return
                 ph_out = self.ph_pid.step(setpoint, x.ph, dt)
                 self._share = ph_out.output
             else:
                 u = self.fuzzy.step(setpoint - x.ph).output
-                self._share = self.loop.step(u, x.ph, setpoint, base, excess_per_share, dt, self._flows_off_setpoint(x))
+                hold = applied is not None or self._flows_off_setpoint(x)
+                self._share = self.loop.step(u, x.ph, setpoint, base, excess_per_share, dt, hold)
         share = self._share
         f_tot = h.total_flow
         acid_sp, base_sp = (1.0 - share) * f_tot, share * f_tot

@@ -74,10 +74,16 @@ def engineering_to_raw(tag: Tag, value: float) -> list[int]:
     if not math.isfinite(value):
         raise ValueError(f"tag {tag.name}: refusing to write non-finite value {value!r}")
     if tag.type == "float32":
-        data = struct.pack(">f", value)
+        try:
+            data = struct.pack(">f", value)
+        except OverflowError:  # rounds beyond ±FLT_MAX
+            raise ValueError(f"tag {tag.name}: {value} {tag.units} is outside the float32 range") from None
     else:
-        raw = round((value - tag.offset) / tag.scale)
+        scaled = (value - tag.offset) / tag.scale
         lo, hi = _RAW_RANGE[tag.type]
+        # An overflowed quotient (huge value, tiny scale) must fail like any other off-range value, not as
+        # the OverflowError round(inf) would raise.
+        raw = round(scaled) if math.isfinite(scaled) else scaled
         if not lo <= raw <= hi:
             raise ValueError(f"tag {tag.name}: {value} {tag.units} is raw {raw}, outside {tag.type} {lo}..{hi}")
         data = struct.pack(_FORMATS[tag.type], raw)

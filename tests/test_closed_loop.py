@@ -1,0 +1,239 @@
+"""The controller against the emulator over Modbus TCP in lockstep: the production scan engine, service and CLI."""
+
+from __future__ import annotations
+
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from phplc.logread import is_finished, iter_messages
+from phplc.scan import ConfigMismatch
+from phplc.service import Service
+
+from .conftest import ROOT, EmulatorFactory, controller_config
+
+Row = tuple[float, float | None, float, str]
+
+
+def run_service(cfg: Any, duration_s: float) -> tuple[list[dict[str, Any]], Any]:
+    svc = Service(cfg)
+    engine = svc.start()
+    records: list[dict[str, Any]] = []
+    engine.on_scan = records.append
+    svc.run(duration_s)
+    return records, svc.stop()
+
+
+def ph_series(records: list[dict[str, Any]], t0: float, t1: float) -> list[float]:
+    return [r["x"]["ph"] for r in records if t0 <= r["t"] < t1 and r["x"]["ph"] is not None]
+
+
+def first_time_within(records: list[dict[str, Any]], t0: float, target: float, band: float) -> float | None:
+    for r in records:
+        if r["t"] >= t0 and r["x"]["ph"] is not None and abs(r["x"]["ph"] - target) <= band:
+            return float(r["t"] - t0)
+    return None
+
+
+def test_hybrid_from_acid_tank_to_7_then_10_and_back(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    emu = make_emulator(lockstep=True, seed=3)
+    cfg = controller_config(
+        emu.port,
+        tmp_path,
+        setpoint={"value": 7.0, "schedule": [{"at_s": 1200.0, "ph": 10.0}, {"at_s": 1500.0, "ph": 7.0}]},
+    )
+    records, result = run_service(cfg, 1800.0)
+    assert len(records) == 18000 and records[-1]["t"] == pytest.approx(1799.9)
+    assert records[0]["x"]["ph"] == pytest.approx(3.0, abs=0.1)  # the acid-filled tank
+    assert all(r["mode"] == "auto" and r["write_ok"] for r in records)
+    # From pH 3 into the legal band 7 ± 1, and held around 7 (see docs/strategy.md for why not ±0.2 here).
+    reach = first_time_within(records, 0.0, 7.0, 1.0)
+    assert reach is not None and reach < 900.0
+    late = ph_series(records, 900.0, 1200.0)
+    assert abs(statistics.fmean(late) - 7.0) < 0.5
+    assert sum(abs(p - 7.0) <= 1.0 for p in late) / len(late) > 0.8
+    # Step to 10: inside ±0.2 within 90 s and held there.
+    up = first_time_within(records, 1200.0, 10.0, 0.2)
+    assert up is not None and up < 90.0
+    held = ph_series(records, 1200.0 + up + 30.0, 1500.0)
+    assert max(abs(p - 10.0) for p in held) <= 0.2
+    # And back: into 7 ± 1 within 300 s.
+    down = first_time_within(records, 1500.0, 7.0, 1.0)
+    assert down is not None and down < 300.0
+    # Everything went to the log, which is finished and holds every scan.
+    assert result.dropped == 0 and len(result.files) == 1 and is_finished(result.files[0])
+    logged = [m.data["scan"] for m in iter_messages(result.files[0], topics=["/scan"])]
+    assert logged == list(range(18000))
+
+
+def test_lockstep_refuses_a_mismatched_step_length(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    emu = make_emulator(lockstep=True, step_dt_s=0.2)
+    cfg = controller_config(emu.port, tmp_path, scan={"lockstep": {"set_step_dt": False}})
+    with pytest.raises(ConfigMismatch, match="step length is 200"):
+        Service(cfg).start()
+
+
+def test_failsafe_on_emulator_loss_and_bumpless_return(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    """The emulator is stopped mid-run and restarted on the same port: FAILSAFE, safe outputs, AUTO again."""
+    emu = make_emulator(lockstep=True, seed=5)
+    port = emu.port
+    cfg = controller_config(port, tmp_path, safety={"comm_loss_scans": 5, "recover_scans": 10})
+    svc = Service(cfg)
+    engine = svc.start()
+    records: list[dict[str, Any]] = []
+    engine.on_scan = records.append
+    for _ in range(600):
+        engine.scan_once()
+    assert records[-1]["mode"] == "auto"
+    emu.stop()
+    lost_at = len(records)
+    for _ in range(20):  # paced at the real period while the emulator is gone
+        engine.scan_once()
+    outage = records[lost_at:]
+    modes = [r["mode"] for r in outage]
+    assert modes[:4] == ["auto"] * 4 and modes[4] == "failsafe"  # the 5th consecutive bad scan
+    assert all(m == "failsafe" for m in modes[4:])
+    assert all(r["acid_valve"] == 0.0 and r["base_valve"] == 0.0 for r in outage[4:])
+    assert all("failsafe" in r["alarms"] and "comm_loss" in r["alarms"] for r in outage[4:])
+    assert all(r["x"]["ph"] is None for r in outage)  # recorded with bad quality, not skipped
+    restarted = make_emulator(lockstep=True, seed=5, port=port)
+    assert restarted.port == port
+    deadline = time.monotonic() + 20
+    while records[-1]["mode"] != "auto":
+        assert time.monotonic() < deadline, "no return to AUTO"
+        engine.scan_once()
+    back = next(i for i in range(lost_at, len(records)) if records[i]["mode"] == "auto" and i > lost_at + 5)
+    good = [i for i in range(lost_at, back) if records[i]["x"]["comm_ok"]]
+    assert len(good) >= 9  # recover_scans good scans before AUTO (the 10th is the first AUTO scan)
+    # Bumpless: the first AUTO scan repeats what the valves had (the safe positions), then the PIDs take over.
+    assert records[back]["acid_valve"] == 0.0 and records[back]["base_valve"] == 0.0
+    for _ in range(50):
+        engine.scan_once()
+    assert records[-1]["mode"] == "auto" and records[-1]["base_valve"] > 0.0
+    summary = svc.stop()
+    scans = [m.data["scan"] for m in iter_messages(summary.files[0], topics=["/scan"])]
+    assert scans == list(range(len(records)))  # the outage scans are in the log, none missing
+    events = [m.data["kind"] for m in iter_messages(summary.files[0], topics=["/events"])]
+    assert "mode_change" in events and "alarm_raised" in events and "comm_error" in events
+
+
+def start_emulator_process(tmp_path: Path) -> tuple[subprocess.Popen[bytes], int]:
+    port_file = tmp_path / "emulator.port"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "plant_emulator.cli",
+            "serve",
+            "--lockstep",
+            "--port",
+            "0",
+            "--port-file",
+            str(port_file),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 30
+    while not (port_file.exists() and port_file.read_text().strip()):
+        assert proc.poll() is None and time.monotonic() < deadline, "emulator did not start"
+        time.sleep(0.05)
+    return proc, int(port_file.read_text())
+
+
+def write_config(tmp_path: Path, port: int, **changes: Any) -> Path:
+    """The shipped config with the port (and any top-level scalar edits) changed, as a TOML file."""
+    text = (ROOT / "config" / "emulator.toml").read_text()
+    text = text.replace("port = 5020", f"port = {port}")
+    for old, new in changes.items():
+        text = text.replace(old, new)
+    path = tmp_path / "phplc.toml"
+    path.write_text(text)
+    return path
+
+
+def test_cli_run_lockstep_duration(tmp_path: Path) -> None:
+    emulator, port = start_emulator_process(tmp_path)
+    try:
+        config = write_config(tmp_path, port)
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "phplc.cli",
+                "run",
+                "--config",
+                str(config),
+                "--duration",
+                "30",
+                "--log-dir",
+                str(tmp_path / "logs"),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert out.returncode == 0, out.stderr
+        assert '"event": "config_loaded"' in out.stdout and '"event": "shutdown"' in out.stdout
+        files = sorted((tmp_path / "logs").glob("pilot-*.mcap"))
+        assert len(files) == 1 and is_finished(files[0])
+        scans = [m.data for m in iter_messages(files[0], topics=["/scan"])]
+        assert len(scans) == 300 and scans[-1]["t"] == pytest.approx(29.9)
+    finally:
+        emulator.terminate()
+        emulator.wait(timeout=20)
+
+
+def test_cli_sigterm_writes_safe_outputs_and_finishes_the_log(tmp_path: Path) -> None:
+    emulator, port = start_emulator_process(tmp_path)
+    try:
+        config = write_config(tmp_path, port, **{'clock = "lockstep"': 'clock = "realtime"'})
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "phplc.cli", "run", "--config", str(config), "--log-dir", str(tmp_path / "logs")],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+        assert proc.returncode == 0, stderr
+        assert b'"safe_outputs_written": true' in stdout
+        files = sorted((tmp_path / "logs").glob("pilot-*.mcap"))
+        assert len(files) == 1 and is_finished(files[0])
+        scans = [m.data for m in iter_messages(files[0], topics=["/scan"])]
+        assert len(scans) > 10
+        from pymodbus.client import ModbusTcpClient
+
+        from plant_emulator.registers import RegisterMap
+
+        client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
+        assert client.connect()
+        regs = client.read_holding_registers(0, count=4, device_id=1).registers
+        client.close()
+        regmap = RegisterMap.build()
+        assert regmap.by_name["acid_valve_cmd"].decode(regs[0:2]) == 0.0
+        assert regmap.by_name["base_valve_cmd"].decode(regs[2:4]) == 0.0
+    finally:
+        emulator.terminate()
+        emulator.wait(timeout=20)
+
+
+def test_check_threads_do_not_leak(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    before = threading.active_count()
+    emu = make_emulator(lockstep=True)
+    run_service(controller_config(emu.port, tmp_path), 5.0)
+    emu.stop()
+    time.sleep(0.2)
+    assert threading.active_count() <= before
