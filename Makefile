@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run demo test lint typecheck check bench experiments clean
+.PHONY: setup run test lint typecheck check bench bench-smoke clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -29,6 +29,14 @@ typecheck: $(STAMP)
 	$(BIN)/mypy phplc plant_emulator
 
 check: lint typecheck test
+
+## Benchmarks: medians of repeated runs, side by side, flat JSON in bench/results.json.
+bench: $(STAMP)
+	$(BIN)/python bench/run.py
+
+## The same at tiny sizes, so the benchmarks cannot rot (asserts nothing about speed).
+bench-smoke: $(STAMP)
+	$(BIN)/python bench/run.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,434 @@
+"""``phplc replay`` on real recorded runs: verify bit for bit, altered and gapped logs, summary, plot, what-if,
+Modbus playback, schema conformance, errors."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pty
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jsonschema  # type: ignore[import-untyped]
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from pymodbus.client import ModbusTcpClient
+
+from phplc.cli import main as cli_main
+from phplc.config import INPUT_ROLES, Config
+from phplc.logread import iter_messages
+from phplc.replay import Playback, ReplayError, open_log, summarize, verify, what_if
+from phplc.schemas import CHANNELS
+from phplc.service import Service
+from plant_emulator.params import PlantParams
+from plant_emulator.plant import Plant
+from plant_emulator.registers import RegisterMap
+from plant_emulator.server import EmulatorDevice, EmulatorServer, ThreadedEmulator
+
+from .conftest import ROOT, controller_config
+
+DURATION_S = 30.0
+SCANS = 300
+
+
+@dataclass(frozen=True)
+class Run:
+    files: list[Path]
+    cfg: Config
+    scans: list[dict[str, Any]]
+
+    @property
+    def log(self) -> Path:
+        return self.files[0]
+
+
+def record(tmp: Path, duration_s: float = DURATION_S, **changes: Any) -> Run:
+    """A real lockstep run against the emulator over loopback TCP, recorded by the service."""
+    plant = Plant(PlantParams.default(), seed=3)
+    device = EmulatorDevice(plant, RegisterMap.build(None), lockstep=True, step_dt_s=0.1)
+    emu = ThreadedEmulator(EmulatorServer(device, host="127.0.0.1", port=0))
+    emu.start()
+    try:
+        cfg = controller_config(emu.port, tmp, **changes)
+        svc = Service(cfg)
+        svc.start()
+        svc.run(duration_s)
+        summary = svc.stop()
+    finally:
+        emu.stop()
+    assert summary.dropped == 0 and summary.record_failure is None
+    scans = [m.data for f in summary.files for m in iter_messages(f, "/scan")]
+    return Run(summary.files, cfg, scans)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    return record(tmp_path_factory.mktemp("replay"), scan={"stats_interval_s": 5.0})
+
+
+def rewrite(
+    src: Path,
+    dst: Path,
+    transform: Callable[[str, dict[str, Any]], dict[str, Any] | None] = lambda topic, data: data,
+    *,
+    attachments: bool = True,
+    replace: dict[str, bytes] | None = None,
+) -> Path:
+    """Copy an MCAP file with the mcap writer, passing every message through ``transform`` (None drops it);
+    ``attachments=False`` leaves them out, ``replace`` swaps the content of named ones."""
+    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+        reader = make_reader(f_in)
+        writer = Writer(f_out, compression=CompressionType.ZSTD)
+        writer.start()
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.id not in channels:
+                if schema is not None and schema.id not in schemas:
+                    schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                sid = schemas[schema.id] if schema is not None else 0
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
+            data = transform(channel.topic, json.loads(message.data))
+            if data is not None:
+                writer.add_message(
+                    channels[channel.id],
+                    message.log_time,
+                    json.dumps(data).encode(),
+                    message.publish_time,
+                    message.sequence,
+                )
+        for m in reader.iter_metadata():
+            writer.add_metadata(m.name, dict(m.metadata))
+        if attachments:
+            for a in reader.iter_attachments():
+                content = (replace or {}).get(a.name, a.data)
+                writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, content)
+        writer.finish()  # type: ignore[no-untyped-call]
+    return dst
+
+
+def cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    """The real CLI in a fresh interpreter."""
+    cmd = [sys.executable, "-m", "phplc.cli", "replay", *map(str, args)]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
+
+
+def raw_image(rec: dict[str, Any]) -> list[int]:
+    """Input registers 0–13 of the emulator's map as one scan logged them (7 float32 tags, contiguous)."""
+    return [r for role in INPUT_ROLES for r in rec["tags"][role]["raw"]]
+
+
+# -- verify ------------------------------------------------------------------------------------------------------------
+def test_recorded_run_verifies_through_the_cli(run: Run) -> None:
+    assert len(run.scans) == SCANS
+    p = cli(run.log, "--verify")
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert f"all {SCANS} scans reproduce bit for bit" in p.stdout
+    assert p.stderr == ""  # no progress line when stderr is not a TTY
+
+
+def test_one_ulp_change_of_one_output_fails_at_that_scan(run: Run, tmp_path: Path) -> None:
+    k = 237
+    original = run.scans[k]["acid_valve"]
+    altered_value = math.nextafter(original, 50.0)  # the smallest possible change of a double
+
+    def alter(topic: str, data: dict[str, Any]) -> dict[str, Any]:
+        if topic == "/scan" and data["scan"] == k:
+            data["acid_valve"] = altered_value
+        return data
+
+    bad = rewrite(run.log, tmp_path / "altered.mcap", alter)
+    p = cli(bad, "--verify")
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert f"FAILED at scan {k}" in p.stdout and "field acid_valve" in p.stdout
+    assert f"{k} scans verified before it" in p.stdout
+    result = verify(open_log([bad]))
+    assert result.divergence is not None
+    assert (result.divergence.scan, result.divergence.field) == (k, "acid_valve")
+    assert result.divergence.logged == altered_value and result.divergence.recomputed == original
+    assert result.scans_verified == k
+    # the untouched copy still verifies: the rewrite itself changes nothing
+    assert verify(open_log([rewrite(run.log, tmp_path / "copy.mcap")])).ok
+
+
+@pytest.mark.parametrize("dropped", [0, 311])
+def test_dropped_scan_is_a_verification_failure(run: Run, tmp_path: Path, dropped: int) -> None:
+    gapped = rewrite(
+        run.log,
+        tmp_path / "gapped.mcap",
+        lambda topic, data: None if topic == "/scan" and data["scan"] == dropped else data,
+    )
+    result = verify(open_log([gapped]))
+    assert result.divergence is not None
+    assert result.divergence.field == "scan" and result.divergence.scan == dropped
+    assert "missing from the log" in result.divergence.reason
+    assert result.scans_verified == dropped
+    assert cli_main(["replay", str(gapped), "--verify", "--json"]) == 1
+
+
+def test_rotated_files_verify_together_not_alone(tmp_path: Path) -> None:
+    rotated = record(tmp_path, 30.0, record={"rotate_mb": 0.02})
+    assert len(rotated.files) >= 3
+    assert verify(open_log(rotated.files)).scans_verified == 300
+    later = verify(open_log(rotated.files[1:]))
+    assert later.divergence is not None and later.divergence.field == "scan"
+
+
+def test_unfinished_file_summarizes_and_its_prefix_verifies(run: Run, tmp_path: Path) -> None:
+    cut = tmp_path / "crashed.mcap"
+    data = run.log.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])  # what a kill -9 leaves: no summary, a torn last record
+    log = open_log([cut])
+    s = summarize(log)
+    assert s["finished"] is False
+    assert 0 < s["scans"] < SCANS and s["last_scan"] == s["scans"] - 1
+    result = verify(log)
+    assert result.ok and result.scans_verified == s["scans"]
+
+
+# -- summary -----------------------------------------------------------------------------------------------------------
+def test_summary_json_matches_the_run(run: Run, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["replay", str(run.log), "--summary", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    phs = [r["x"]["ph"] for r in run.scans if r["x"]["ph"] is not None]
+    assert s["scans"] == SCANS and s["missing_scans"] == 0
+    assert s["duration_s"] == pytest.approx(DURATION_S)
+    assert s["ph_last"] == phs[-1]
+    assert s["ph_mean"] == pytest.approx(sum(phs) / len(phs))
+    assert s["ph_min"] == min(phs) and s["ph_max"] == max(phs)
+    assert s["overruns"] == 0 and s["missed_periods"] == 0
+    assert s["latency_p99_ms"] == 0.0  # lockstep never waits
+    exec_ms = sorted(r["exec_ms"] for r in run.scans)
+    assert s["exec_max_ms"] == exec_ms[-1] and s["exec_p99_ms"] == exec_ms[math.ceil(0.99 * SCANS) - 1]
+    assert sum(s["mode_time_s"].values()) == pytest.approx(DURATION_S)
+    assert s["finished"] is True and s["plant"] == "pilot" and s["strategy"] == "hybrid"
+    assert s["config_sha256"] == run.cfg.sha256()
+    raised: dict[str, int] = {}
+    for m in iter_messages(run.log, "/events"):
+        if m.data["kind"] == "alarm_raised":
+            raised[m.data["alarm"]] = raised.get(m.data["alarm"], 0) + 1
+    assert s["alarms_raised"] == raised
+
+
+def test_summary_text_is_the_default(run: Run, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["replay", str(run.log)]) == 0
+    out = capsys.readouterr().out
+    assert f"{SCANS} scans (0–{SCANS - 1}, none missing) over 60.0 s" in out
+    assert "finished" in out and "time in mode: auto 60.0 s" in out
+
+
+def test_progress_on_a_tty_only(run: Run) -> None:
+    master, slave = pty.openpty()
+    try:
+        cmd = [sys.executable, "-m", "phplc.cli", "replay", str(run.log), "--json"]
+        p = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=slave, timeout=60)
+        os.close(slave)
+        slave = -1
+        seen = b""
+        with _suppress_eio():
+            while chunk := os.read(master, 4096):
+                seen += chunk
+    finally:
+        os.close(master)
+        if slave >= 0:
+            os.close(slave)
+    assert p.returncode == 0
+    assert b"reading log:" in seen and b"%" in seen
+
+
+class _suppress_eio:
+    """Reading a pty master after the slave closed raises EIO on Linux: that is the end of the data."""
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, typ: type[BaseException] | None, exc: BaseException | None, tb: object) -> bool:
+        return isinstance(exc, OSError)
+
+
+# -- plot --------------------------------------------------------------------------------------------------------------
+def test_plot_writes_a_png(run: Run, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run.png"
+    assert cli_main(["replay", str(run.log), "--plot", str(out), "--start", "10", "--end", "40"]) == 0
+    assert "plot: 301 scans" in capsys.readouterr().out
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(data) > 30_000
+    assert cli_main(["replay", str(run.log), "--plot", str(out), "--start", "100"]) == 2
+    assert "no scans between" in capsys.readouterr().err
+
+
+# -- what-if -----------------------------------------------------------------------------------------------------------
+def _changed(cfg: Config, **flow_acid: float) -> Config:
+    data = cfg.model_dump(mode="json")
+    data["flow_loops"]["acid"].update(flow_acid)
+    return Config.model_validate(data)
+
+
+def test_what_if_with_other_tuning_differs_and_same_config_does_not(run: Run) -> None:
+    log = open_log([run.log])
+    same = what_if(log, run.cfg)
+    assert same.scans == SCANS and same.mode_differs == 0
+    for name, d in same.outputs.items():
+        assert d.n > 0 and d.max_abs == 0.0 and d.rms == 0.0, name
+    other = what_if(log, _changed(run.cfg, kp=5.0, ki=0.2))
+    acid = other.outputs["acid_valve"]
+    assert acid.n == SCANS and acid.max_abs > 1.0 and 0 < acid.rms <= acid.max_abs
+    assert other.outputs["share"].max_abs == 0.0  # open loop: the pH loop sees the same logged pH
+
+
+def test_what_if_through_the_cli_with_plot_overlay(
+    run: Run, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    other = tmp_path / "other.json"
+    other.write_text(_changed(run.cfg, kp=5.0).canonical_json())
+    png = tmp_path / "what_if.png"
+    assert cli_main(["replay", str(run.log), "--config", str(other), "--json", "--plot", str(png)]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    w = next(obj for obj in lines if obj["action"] == "what_if")
+    assert w["open_loop"] is True and "open loop" in w["note"]
+    assert w["outputs"]["acid_valve"]["max_abs_diff"] > 0 and w["outputs"]["base_valve"]["max_abs_diff"] == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # --verify with another config: does that config reproduce the log? (no: exit 1)
+    assert cli_main(["replay", str(run.log), "--verify", "--config", str(other)]) == 1
+    assert "FAILED at scan 0" in capsys.readouterr().out
+
+
+# -- play --------------------------------------------------------------------------------------------------------------
+@pytest.fixture
+def client_for() -> Iterator[Callable[[int], ModbusTcpClient]]:
+    clients: list[ModbusTcpClient] = []
+
+    def make(port: int) -> ModbusTcpClient:
+        c = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
+        assert c.connect()
+        clients.append(c)
+        return c
+
+    yield make
+    for c in clients:
+        c.close()
+
+
+def test_play_serves_logged_raw_registers_at_logged_timing(
+    run: Run, client_for: Callable[[int], ModbusTcpClient]
+) -> None:
+    rate = 30.0  # 60 s of log in 2 s
+    images = [raw_image(r) for r in run.scans]
+    pb = Playback(open_log([run.log]), port=0, rate=rate)
+    t0 = time.monotonic()
+    port = pb.start()
+    c = client_for(port)
+    seen: list[int] = []
+    for _ in range(4):
+        before = time.monotonic() - t0
+        rr = c.read_input_registers(0, count=14, device_id=1)
+        after = time.monotonic() - t0
+        assert not rr.isError(), rr
+        matches = [k for k, img in enumerate(images) if img == rr.registers]
+        assert matches, "the served registers are not any logged scan's raw registers"
+        # scan k is served from k·dt/rate on; allow a few scans of slack for scheduling on a loaded machine
+        lo, hi = math.floor(before * rate / 0.1) - 5, math.ceil(after * rate / 0.1) + 5
+        assert any(lo <= k <= hi for k in matches), (matches[:3], before, after)
+        seen.append(max(k for k in matches if lo <= k <= hi))
+        time.sleep(0.3)
+    assert seen == sorted(seen) and seen[-1] > seen[0]
+    assert seen[0] <= 5  # the first read gets the first scan(s)
+    assert c.write_registers(0, [1, 2, 3, 4], device_id=1).isError() is False  # outputs of a controller under test
+    assert pb.wait(DURATION_S / rate + 5.0), "playback did not stop at the end of the log"
+    assert pb.error is None and pb.scans_served == SCANS
+    probe = ModbusTcpClient("127.0.0.1", port=port, timeout=0.5, retries=0)
+    assert not probe.connect()
+    probe.close()
+
+
+def test_play_answers_unreadable_tags_with_an_exception_and_stops_on_request(
+    run: Run, tmp_path: Path, client_for: Callable[[int], ModbusTcpClient]
+) -> None:
+    def no_ph(topic: str, data: dict[str, Any]) -> dict[str, Any]:
+        if topic == "/scan" and data["scan"] < 50:
+            data["tags"]["ph"] = {"v": None, "q": "timeout", "raw": []}
+        return data
+
+    log = open_log([rewrite(run.log, tmp_path / "comm_loss.mcap", no_ph)])
+    pb = Playback(log, port=0, rate=1.0)  # 5 s of comm loss at the start: well beyond the reads below
+    c = client_for(pb.start())
+    rr = c.read_input_registers(0, count=2, device_id=1)
+    assert rr.isError() and rr.exception_code == 11  # gateway target failed to respond
+    rr = c.read_input_registers(2, count=2, device_id=1)
+    assert not rr.isError() and rr.registers in [r["tags"]["acid_flow"]["raw"] for r in run.scans[:50]]
+    pb.stop()
+    assert pb.wait(5.0) and pb.scans_served < 50
+
+
+def test_play_cli_stops_on_sigint(run: Run) -> None:
+    cmd = [sys.executable, "-m", "phplc.cli", "replay", str(run.log), "--play", "--port", "0", "--rate", "0.5"]
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stderr is not None
+        line = p.stderr.readline()
+        assert "serving" in line and "127.0.0.1:" in line, line
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=10) == 0
+        assert "playback ended" in p.stderr.read()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+# -- schemas and errors ------------------------------------------------------------------------------------------------
+def test_recorded_messages_validate_against_the_channel_schemas(run: Run) -> None:
+    validators = {c.topic: jsonschema.Draft202012Validator(c.schema) for c in CHANNELS}
+    counts: dict[str, int] = {}
+    for m in iter_messages(run.log):
+        validators[m.topic].validate(m.data)
+        counts[m.topic] = counts.get(m.topic, 0) + 1
+    assert counts["/scan"] == SCANS and counts["/events"] >= 3 and counts["/stats"] >= 5
+
+
+def test_errors_are_one_line_naming_the_file_exit_2(
+    run: Run, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    not_mcap = tmp_path / "notes.mcap"
+    not_mcap.write_text("hello\n")
+    no_scan = rewrite(run.log, tmp_path / "events_only.mcap", lambda t, d: None if t == "/scan" else d)
+    no_config = rewrite(run.log, tmp_path / "no_config.mcap", attachments=False)
+    cases = [
+        ([str(tmp_path / "absent.mcap")], "absent.mcap: no such file"),
+        ([str(not_mcap)], "notes.mcap: not an MCAP file"),
+        ([str(no_scan)], "events_only.mcap: no /scan messages"),
+        ([str(no_config), "--verify"], "no_config.mcap: no config.json attachment"),
+        ([str(no_config), "--play", "--port", "0"], "no_config.mcap: no config.json attachment"),
+        ([str(run.log), "--config", str(tmp_path / "absent.toml")], "absent.toml: cannot read"),
+        ([str(run.log), "--rate", "2"], "--rate only goes with --play"),
+    ]
+    for argv, expected in cases:
+        assert cli_main(["replay", *argv]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and expected in err, (argv, err)
+    # a log without config still summarizes (the summary does not need it)
+    assert cli_main(["replay", str(no_config)]) == 0
+    assert "config not attached" in capsys.readouterr().out
+    with pytest.raises(ReplayError, match=r"no config\.json"):
+        open_log([no_config]).config()
+
+
+def test_files_of_other_runs_are_refused_or_fail(run: Run, tmp_path: Path) -> None:
+    config = json.loads(run.cfg.canonical_json())
+    config["flow_loops"]["acid"]["kp"] = 1.0
+    foreign = rewrite(run.log, tmp_path / "foreign.mcap", replace={"config.json": json.dumps(config).encode()})
+    with pytest.raises(ReplayError, match="recorded with another config"):
+        open_log([run.log, foreign])
+    # the same run twice passes the config check, but its scan numbers start over: a verification failure
+    result = verify(open_log([run.log, run.log]))
+    assert result.divergence is not None and result.divergence.scan == SCANS
+    assert f"where {SCANS} was due" in result.divergence.reason
