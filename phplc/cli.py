@@ -156,6 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
     from .replay import add_parser as add_replay_parser
 
     add_replay_parser(sub)
+
+    from .experiment import add_parser as add_experiment_parser
+
+    add_experiment_parser(sub)
     return parser
 
 

@@ -342,6 +342,9 @@ class ScanEngine:
         self.clock = clock
         self.recorder = recorder
         self.on_scan = on_scan
+        # Called in the scan thread after every scan with the /scan record (watchdog pings, status for the operator
+        # interface and metrics): each must be cheap and must not block.
+        self.listeners: list[Callable[[dict[str, Any]], None]] = []
         self.controller = Controller(cfg)
         self.stats = TimingStats()
         self.inbox = OperatorInbox()
@@ -418,6 +421,8 @@ class ScanEngine:
             self.first_good_scan.set()
         if self.on_scan is not None:
             self.on_scan(rec)
+        for listener in self.listeners:
+            listener(rec)
         return rec
 
     def _events(

@@ -136,7 +136,7 @@ def test_recorded_run_verifies_through_the_cli(run: Run) -> None:
 
 
 def test_one_ulp_change_of_one_output_fails_at_that_scan(run: Run, tmp_path: Path) -> None:
-    k = 237
+    k = 137
     original = run.scans[k]["acid_valve"]
     altered_value = math.nextafter(original, 50.0)  # the smallest possible change of a double
 
@@ -159,7 +159,7 @@ def test_one_ulp_change_of_one_output_fails_at_that_scan(run: Run, tmp_path: Pat
     assert verify(open_log([rewrite(run.log, tmp_path / "copy.mcap")])).ok
 
 
-@pytest.mark.parametrize("dropped", [0, 311])
+@pytest.mark.parametrize("dropped", [0, 211])
 def test_dropped_scan_is_a_verification_failure(run: Run, tmp_path: Path, dropped: int) -> None:
     gapped = rewrite(
         run.log,
@@ -175,9 +175,9 @@ def test_dropped_scan_is_a_verification_failure(run: Run, tmp_path: Path, droppe
 
 
 def test_rotated_files_verify_together_not_alone(tmp_path: Path) -> None:
-    rotated = record(tmp_path, 30.0, record={"rotate_mb": 0.02})
+    rotated = record(tmp_path, 20.0, record={"rotate_mb": 0.02})
     assert len(rotated.files) >= 3
-    assert verify(open_log(rotated.files)).scans_verified == 300
+    assert verify(open_log(rotated.files)).scans_verified == 200
     later = verify(open_log(rotated.files[1:]))
     assert later.divergence is not None and later.divergence.field == "scan"
 
@@ -221,8 +221,8 @@ def test_summary_json_matches_the_run(run: Run, capsys: pytest.CaptureFixture[st
 def test_summary_text_is_the_default(run: Run, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["replay", str(run.log)]) == 0
     out = capsys.readouterr().out
-    assert f"{SCANS} scans (0–{SCANS - 1}, none missing) over 60.0 s" in out
-    assert "finished" in out and "time in mode: auto 60.0 s" in out
+    assert f"{SCANS} scans (0–{SCANS - 1}, none missing) over 30.0 s" in out
+    assert "finished" in out and "time in mode: auto 30.0 s" in out
 
 
 def test_progress_on_a_tty_only(run: Run) -> None:
@@ -257,8 +257,8 @@ class _suppress_eio:
 # -- plot --------------------------------------------------------------------------------------------------------------
 def test_plot_writes_a_png(run: Run, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run.png"
-    assert cli_main(["replay", str(run.log), "--plot", str(out), "--start", "10", "--end", "40"]) == 0
-    assert "plot: 301 scans" in capsys.readouterr().out
+    assert cli_main(["replay", str(run.log), "--plot", str(out), "--start", "10", "--end", "20"]) == 0
+    assert "plot: 101 scans" in capsys.readouterr().out
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(data) > 30_000
@@ -309,19 +309,19 @@ def client_for() -> Iterator[Callable[[int], ModbusTcpClient]]:
 
     def make(port: int) -> ModbusTcpClient:
         c = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
-        assert c.connect()
+        assert c.connect()  # type: ignore[no-untyped-call]
         clients.append(c)
         return c
 
     yield make
     for c in clients:
-        c.close()
+        c.close()  # type: ignore[no-untyped-call]
 
 
 def test_play_serves_logged_raw_registers_at_logged_timing(
     run: Run, client_for: Callable[[int], ModbusTcpClient]
 ) -> None:
-    rate = 30.0  # 60 s of log in 2 s
+    rate = 30.0  # 30 s of log in 1 s
     images = [raw_image(r) for r in run.scans]
     pb = Playback(open_log([run.log]), port=0, rate=rate)
     t0 = time.monotonic()
@@ -339,15 +339,15 @@ def test_play_serves_logged_raw_registers_at_logged_timing(
         lo, hi = math.floor(before * rate / 0.1) - 5, math.ceil(after * rate / 0.1) + 5
         assert any(lo <= k <= hi for k in matches), (matches[:3], before, after)
         seen.append(max(k for k in matches if lo <= k <= hi))
-        time.sleep(0.3)
+        time.sleep(0.15)
     assert seen == sorted(seen) and seen[-1] > seen[0]
     assert seen[0] <= 5  # the first read gets the first scan(s)
     assert c.write_registers(0, [1, 2, 3, 4], device_id=1).isError() is False  # outputs of a controller under test
     assert pb.wait(DURATION_S / rate + 5.0), "playback did not stop at the end of the log"
     assert pb.error is None and pb.scans_served == SCANS
     probe = ModbusTcpClient("127.0.0.1", port=port, timeout=0.5, retries=0)
-    assert not probe.connect()
-    probe.close()
+    assert not probe.connect()  # type: ignore[no-untyped-call]
+    probe.close()  # type: ignore[no-untyped-call]
 
 
 def test_play_answers_unreadable_tags_with_an_exception_and_stops_on_request(

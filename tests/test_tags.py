@@ -76,8 +76,8 @@ def test_decode_matches_pymodbus_for_any_registers(dtype: DType, order: WordOrde
     t = tag(type=dtype, word_order=order)
     regs = data.draw(st.lists(st.integers(0, 0xFFFF), min_size=t.count, max_size=t.count))
     value = raw_to_engineering(t, regs)
-    assert isinstance(value, float) or (dtype != "float32" and isinstance(value, int | float))
-    assert same(float(value), pymodbus_decode(t, regs))
+    assert isinstance(value, float)
+    assert same(value, pymodbus_decode(t, regs))
 
 
 @pytest.mark.parametrize("order", ORDERS)
@@ -237,11 +237,9 @@ def test_decode_block_quality_and_raw() -> None:
     (block,) = coalesce(inputs)
     assert (block.start, block.count) == (0, 14)
     image = [0] * block.count
-    values = {"ph": 7.0, "acid_flow": math.nan, "base_flow": 2.0, "acid_conductivity": -3.0}
     for t, off in block.tags:
-        image[off : off + 2] = engineering_to_raw(t, 7.0) if t.name not in values else [0, 0]
-    image[0:2] = engineering_to_raw(cfg.tag("ph"), 7.0)
-    image[2:4] = [0x7FC0, 0x0000]  # a quiet NaN: engineering_to_raw would refuse to make it
+        image[off : off + t.count] = engineering_to_raw(t, 7.0)
+    image[2:4] = [0x7FC0, 0x0000]  # acid_flow: a quiet NaN, which engineering_to_raw would refuse to make
     image[4:6] = engineering_to_raw(cfg.tag("base_flow"), 2.0)
     image[6:8] = engineering_to_raw(cfg.tag("acid_conductivity"), -3.0)
     out = decode_block(block, image)
@@ -254,7 +252,9 @@ def test_decode_block_quality_and_raw() -> None:
     assert out["base_valve_position"].good and out["base_valve_position"].value == 7.0
     bad = bad_block(block, Quality.TIMEOUT)
     assert set(bad) == set(out)
-    assert all(math.isnan(v.value) and v.quality is Quality.TIMEOUT and not v.good and v.raw == () for v in bad.values())
+    assert all(
+        math.isnan(v.value) and v.quality is Quality.TIMEOUT and not v.good and v.raw == () for v in bad.values()
+    )
     assert not BAD_COMM.good and BAD_COMM.quality is Quality.COMM_ERROR
 
 
@@ -373,7 +373,9 @@ def tag_layouts(draw: st.DrawFn) -> list[Tag]:
 
 
 @settings(max_examples=80, deadline=None)
-@given(tags=tag_layouts(), max_gap=st.integers(0, 4), limit=st.sampled_from([MAX_READ_REGISTERS, MAX_WRITE_REGISTERS, 7]))
+@given(
+    tags=tag_layouts(), max_gap=st.integers(0, 4), limit=st.sampled_from([MAX_READ_REGISTERS, MAX_WRITE_REGISTERS, 7])
+)
 def test_coalesce_properties(tags: list[Tag], max_gap: int, limit: int) -> None:
     blocks = coalesce(tags, limit=limit, max_gap=max_gap)
     seen = [t.name for b in blocks for t, _ in b.tags]
@@ -413,7 +415,10 @@ def test_write_blocks_one_request_for_adjacent_outputs() -> None:
     assert len(both) == 1 and both[0][0].count == 6 and both[0][1][4:] == [7, 100]
     # A gap is never bridged in a write: that would overwrite the register in between.
     split = write_blocks(tags, {"acid_valve_cmd": 1.0, "step": 7.0})
-    assert [(b.start, b.count, r) for b, r in split] == [(0, 2, engineering_to_raw(tags["acid_valve_cmd"], 1.0)), (4, 1, [7])]
+    assert [(b.start, b.count, r) for b, r in split] == [
+        (0, 2, engineering_to_raw(tags["acid_valve_cmd"], 1.0)),
+        (4, 1, [7]),
+    ]
     with pytest.raises(ValueError, match="tag base_valve_cmd"):
         write_blocks(tags, {"acid_valve_cmd": 1.0, "base_valve_cmd": math.nan})
 
