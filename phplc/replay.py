@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
 import math
 import signal
@@ -59,6 +60,7 @@ __all__ = [
 
 SCAN_TOPIC: Final = "/scan"
 EVENT_TOPIC: Final = "/events"
+STATS_TOPIC: Final = "/stats"
 CONFIG_ATTACHMENT: Final = "config.json"
 #: Outputs compared by the what-if: the valve commands and the setpoints the pH loop hands to the flow loops.
 WHAT_IF_OUTPUTS: Final = ("acid_valve", "base_valve", "share", "acid_sp", "base_sp")
@@ -267,6 +269,10 @@ def _stats(prefix: str, values: array[float]) -> dict[str, float]:
     }
 
 
+def _num(v: Any, default: float = math.nan) -> float:
+    return float(v) if isinstance(v, int | float) else default
+
+
 def summarize(log: Log) -> dict[str, Any]:
     """One pass over /scan and /events: counts, timing, time per mode, pH statistics, alarms, comm trouble."""
     scans = 0
@@ -285,7 +291,11 @@ def summarize(log: Log) -> dict[str, Any]:
     comm_bad = write_failed = 0
     alarms: Counter[str] = Counter()
     events: Counter[str] = Counter()
-    for topic, _, m in log.messages((SCAN_TOPIC, EVENT_TOPIC)):
+    record_dropped = 0
+    for topic, _, m in log.messages((SCAN_TOPIC, EVENT_TOPIC, STATS_TOPIC)):
+        if topic == STATS_TOPIC:
+            record_dropped = max(record_dropped, int(_num(m.get("record_dropped"), 0.0)))
+            continue
         if topic == EVENT_TOPIC:
             kind = str(m.get("kind"))
             events[kind] += 1
@@ -306,10 +316,10 @@ def summarize(log: Log) -> dict[str, Any]:
         scans += 1
         last_scan, t_prev, dt_prev = n, t, dt
         mode_prev = str(m.get("mode"))
-        overruns = max(overruns, int(m.get("overruns", 0)))
-        missed += int(m.get("missed", 0))
-        lat.append(float(m.get("lat_ms", math.nan)))
-        exe.append(float(m.get("exec_ms", math.nan)))
+        overruns = max(overruns, int(_num(m.get("overruns"), 0.0)))
+        missed += int(_num(m.get("missed"), 0.0))
+        lat.append(_num(m.get("lat_ms")))
+        exe.append(_num(m.get("exec_ms")))
         x = m.get("x", {})
         v = x.get("ph")
         if v is None:
@@ -359,6 +369,7 @@ def summarize(log: Log) -> dict[str, Any]:
         "comm_error_events": events.get("comm_error", 0),
         "comm_bad_scans": comm_bad,
         "write_failed_scans": write_failed,
+        "record_dropped": record_dropped,  # the recorder's own count of messages that never reached a file
         "events": dict(events),
     }
 
@@ -453,7 +464,7 @@ def verify(log: Log, config: Config | None = None, *, config_source: str | None 
         t_f = float(t) if isinstance(t, int | float) else None
         if not isinstance(n, int) or n != expected:
             if isinstance(n, int) and n > expected:
-                what = "scan 0" if expected == 0 else f"scans {expected}..{n - 1}"
+                what = f"scan {expected}" if n == expected + 1 else f"scans {expected}..{n - 1}"
                 reason = (
                     f"{what} missing from the log (dropped records, or a later file of a rotated run): the "
                     "controller's state past the gap cannot be reproduced"
@@ -561,7 +572,11 @@ def what_if(
             missing += n - last - 1
         last = n
         t = float(rec["t"])
-        y = output_fields(controller.step(inputs_from_record(rec)))
+        try:
+            x = inputs_from_record(rec)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ReplayError(f"{log.name}: scan {n}: inputs cannot be rebuilt ({type(exc).__name__}: {exc})") from None
+        y = output_fields(controller.step(x))
         scans += 1
         for k, diff in outputs.items():
             diff.add(t, rec.get(k), y[k])
@@ -952,6 +967,7 @@ def format_summary(s: dict[str, Any]) -> str:
         "  alarms raised: " + (", ".join(f"{k} ×{v}" for k, v in sorted(s["alarms_raised"].items())) or "none"),
         f"  comm errors: {s['comm_error_events']} events, {s['comm_bad_scans']} scans with comm down, "
         f"{s['write_failed_scans']} scans whose write failed",
+        f"  recorder: {s['record_dropped']} messages dropped, {s['missing_scans']} scans missing from the file(s)",
     ]
     return "\n".join(lines)
 
@@ -1064,6 +1080,7 @@ _DEFAULTS: Final[dict[str, Any]] = {"rate": 1.0, "host": "127.0.0.1", "port": 50
 
 
 def _play(args: argparse.Namespace, log: Log) -> None:
+    log = dataclasses.replace(log, progress=False)  # the playback shows its own status line
     pb = Playback(log, host=args.host, port=args.port, rate=args.rate, loop=args.loop, device=args.device)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

@@ -127,7 +127,9 @@ class Safety:
             out = self._manual
         else:
             out = (_valve(requested[0], safe[0]), _valve(requested[1], safe[1]))
-        overridden = out != requested
+        # Not in AUTO, the strategy is overridden even when it asks for what the valves get (as it will once it
+        # tracks them): it must keep being told, so that the first AUTO scan starts from the valves.
+        overridden = self._mode is not Mode.AUTO or out != requested
 
         alarms = set()
         if self._mode is Mode.FAILSAFE:

@@ -14,6 +14,7 @@ from pathlib import Path
 import structlog
 
 from .config import ConfigError, EmulatorConfig, load_config, load_scenarios
+from .faults import ScenarioError, load_scenario
 from .plant import Plant
 from .registers import RegisterMap
 from .server import EmulatorDevice, EmulatorServer
@@ -37,18 +38,23 @@ def configure_logging(level: str = "info") -> None:
     )
 
 
-def _load(path: str | None) -> EmulatorConfig:
+def _load(path: str | None, overrides: Sequence[str] = ()) -> EmulatorConfig:
     try:
-        return load_config(Path(path) if path else None)
+        return load_config(Path(path) if path else None, overrides=overrides)
     except ConfigError as exc:
         print(str(exc), file=sys.stderr)
         raise SystemExit(2) from exc
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    config = _load(args.config)
+    config = _load(args.config, args.set or ())
     s = config.server
-    plant = Plant(config.plant, seed=s.seed if args.seed is None else args.seed)
+    try:
+        scenario = load_scenario(Path(args.scenario)) if args.scenario else None
+    except (ScenarioError, OSError) as exc:
+        print(f"{args.scenario}: {exc}", file=sys.stderr)
+        return 2
+    plant = Plant(config.plant, seed=s.seed if args.seed is None else args.seed, scenario=scenario)
     device = EmulatorDevice(
         plant,
         RegisterMap.build(config.modbus),
@@ -121,6 +127,13 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--speed", type=float, help="real-time mode: plant seconds per wall second")
     serve.add_argument("--seed", type=int, help="noise seed (one seed reproduces a run exactly)")
     serve.add_argument("--port-file", help="write the bound port to this file once listening")
+    serve.add_argument("--scenario", help="a scenario file (disturbances, faults) started at plant time 0")
+    serve.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. acid_line.feed_concentration_mol_l=0.051 (TOML value; repeatable)",
+    )
     serve.set_defaults(func=cmd_serve)
 
     regs = sub.add_parser("registers", help="print the register map")

@@ -7,6 +7,7 @@ note); the server and register-encoding sections are validated here. Every error
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -85,7 +86,32 @@ def parse_config(data: dict[str, Any], source: str) -> EmulatorConfig:
     return EmulatorConfig(server=server, modbus=modbus, plant=plant)
 
 
-def load_config(path: Path | None = None) -> EmulatorConfig:
+def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> list[str]:
+    """Apply ``key.path=value`` overrides (TOML values) in place; returns the problems found."""
+    problems = []
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            problems.append(f"--set {item!r}: expected KEY=VALUE")
+            continue
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()  # a bare word: a string
+        node = data
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                problems.append(f"--set {key}: {part} is not a table")
+                break
+            node = child
+        else:
+            node[parts[-1]] = value
+    return problems
+
+
+def load_config(path: Path | None = None, overrides: Sequence[str] = ()) -> EmulatorConfig:
     path = path or DEFAULT_CONFIG
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -93,6 +119,9 @@ def load_config(path: Path | None = None) -> EmulatorConfig:
         raise ConfigError(str(path), [f"cannot read: {exc.strerror}"]) from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), [f"TOML syntax: {exc}"]) from exc
+    problems = apply_overrides(data, overrides)
+    if problems:
+        raise ConfigError(str(path), problems)
     return parse_config(data, str(path))
 
 

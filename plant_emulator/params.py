@@ -166,6 +166,13 @@ class LineParams(_Params):
     )
     pump: PumpParams = PumpParams()
     valve: ValveParams = ValveParams()
+    initial_valve_pct: float = Field(
+        0.0,
+        ge=0.0,
+        le=100.0,
+        description="assumed: stem position at start, line settled there (0: closed; experiments start at their "
+        "operating point)",
+    )
     transport_delay_s: float = Field(
         2.9,
         ge=0.0,

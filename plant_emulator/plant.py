@@ -331,8 +331,8 @@ class Plant:
         self._max_substep = params.simulation.max_substep_s
         self._ph_interval = params.simulation.ph_update_interval_s
         self._lines: dict[Line, FeedLine] = {
-            "acid": FeedLine(params.acid_line),
-            "base": FeedLine(params.base_line),
+            "acid": FeedLine(params.acid_line, initial_command_pct=params.acid_line.initial_valve_pct),
+            "base": FeedLine(params.base_line, initial_command_pct=params.base_line.initial_valve_pct),
         }
         self._acid = self._lines["acid"]
         self._base = self._lines["base"]

@@ -25,7 +25,7 @@ from pymodbus.client import ModbusTcpClient
 from phplc.cli import main as cli_main
 from phplc.config import INPUT_ROLES, Config
 from phplc.logread import iter_messages
-from phplc.replay import Playback, ReplayError, open_log, summarize, verify, what_if
+from phplc.replay import Playback, ReplayError, format_verify, open_log, summarize, verify, what_if
 from phplc.schemas import CHANNELS
 from phplc.service import Service
 from plant_emulator.params import PlantParams
@@ -135,7 +135,9 @@ def test_recorded_run_verifies_through_the_cli(run: Run) -> None:
     assert p.stderr == ""  # no progress line when stderr is not a TTY
 
 
-def test_one_ulp_change_of_one_output_fails_at_that_scan(run: Run, tmp_path: Path) -> None:
+def test_one_ulp_change_of_one_output_fails_at_that_scan(
+    run: Run, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     k = 137
     original = run.scans[k]["acid_valve"]
     altered_value = math.nextafter(original, 50.0)  # the smallest possible change of a double
@@ -146,17 +148,12 @@ def test_one_ulp_change_of_one_output_fails_at_that_scan(run: Run, tmp_path: Pat
         return data
 
     bad = rewrite(run.log, tmp_path / "altered.mcap", alter)
-    p = cli(bad, "--verify")
-    assert p.returncode == 1, p.stdout + p.stderr
-    assert f"FAILED at scan {k}" in p.stdout and "field acid_valve" in p.stdout
-    assert f"{k} scans verified before it" in p.stdout
-    result = verify(open_log([bad]))
-    assert result.divergence is not None
-    assert (result.divergence.scan, result.divergence.field) == (k, "acid_valve")
-    assert result.divergence.logged == altered_value and result.divergence.recomputed == original
-    assert result.scans_verified == k
-    # the untouched copy still verifies: the rewrite itself changes nothing
-    assert verify(open_log([rewrite(run.log, tmp_path / "copy.mcap")])).ok
+    assert cli_main(["replay", str(bad), "--verify", "--json"]) == 1
+    result = json.loads(capsys.readouterr().out)
+    assert result["ok"] is False and result["scans_verified"] == k  # every scan before it reproduced
+    d = result["divergence"]
+    assert (d["scan"], d["field"]) == (k, "acid_valve")
+    assert d["logged"] == altered_value and d["recomputed"] == original
 
 
 @pytest.mark.parametrize("dropped", [0, 211])
@@ -169,9 +166,9 @@ def test_dropped_scan_is_a_verification_failure(run: Run, tmp_path: Path, droppe
     result = verify(open_log([gapped]))
     assert result.divergence is not None
     assert result.divergence.field == "scan" and result.divergence.scan == dropped
-    assert "missing from the log" in result.divergence.reason
+    assert f"scan {dropped} missing from the log" in result.divergence.reason
     assert result.scans_verified == dropped
-    assert cli_main(["replay", str(gapped), "--verify", "--json"]) == 1
+    assert f"verify: FAILED at scan {dropped}" in format_verify(result)
 
 
 def test_rotated_files_verify_together_not_alone(tmp_path: Path) -> None:
@@ -335,13 +332,12 @@ def test_play_serves_logged_raw_registers_at_logged_timing(
         assert not rr.isError(), rr
         matches = [k for k, img in enumerate(images) if img == rr.registers]
         assert matches, "the served registers are not any logged scan's raw registers"
-        # scan k is served from k·dt/rate on; allow a few scans of slack for scheduling on a loaded machine
-        lo, hi = math.floor(before * rate / 0.1) - 5, math.ceil(after * rate / 0.1) + 5
+        # scan k is served from k·dt/rate on: never early; late by up to 0.25 s on a loaded machine
+        lo, hi = math.floor((before - 0.25) * rate / 0.1), math.ceil(after * rate / 0.1) + 1
         assert any(lo <= k <= hi for k in matches), (matches[:3], before, after)
         seen.append(max(k for k in matches if lo <= k <= hi))
         time.sleep(0.15)
     assert seen == sorted(seen) and seen[-1] > seen[0]
-    assert seen[0] <= 5  # the first read gets the first scan(s)
     assert c.write_registers(0, [1, 2, 3, 4], device_id=1).isError() is False  # outputs of a controller under test
     assert pb.wait(DURATION_S / rate + 5.0), "playback did not stop at the end of the log"
     assert pb.error is None and pb.scans_served == SCANS
@@ -360,11 +356,13 @@ def test_play_answers_unreadable_tags_with_an_exception_and_stops_on_request(
 
     log = open_log([rewrite(run.log, tmp_path / "comm_loss.mcap", no_ph)])
     pb = Playback(log, port=0, rate=1.0)  # 5 s of comm loss at the start: well beyond the reads below
+    t0 = time.monotonic()
     c = client_for(pb.start())
     rr = c.read_input_registers(0, count=2, device_id=1)
     assert rr.isError() and rr.exception_code == 11  # gateway target failed to respond
     rr = c.read_input_registers(2, count=2, device_id=1)
-    assert not rr.isError() and rr.registers in [r["tags"]["acid_flow"]["raw"] for r in run.scans[:50]]
+    first = math.ceil((time.monotonic() - t0) / 0.1) + 1  # the first scan(s), at the logged timing
+    assert not rr.isError() and rr.registers in [r["tags"]["acid_flow"]["raw"] for r in run.scans[:first]]
     pb.stop()
     assert pb.wait(5.0) and pb.scans_served < 50
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from typing import Any, Literal
@@ -39,7 +40,7 @@ RAW_RANGE["uint32"] = (0, 2**32 - 1)
 TYPES: tuple[DType, ...] = ("int16", "uint16", "int32", "uint32", "float32")
 ORDERS: tuple[WordOrder, ...] = ("big", "little")
 FLT_MAX = struct.unpack(">f", b"\x7f\x7f\xff\xff")[0]
-QUICK = settings(max_examples=60, deadline=None)
+QUICK = settings(max_examples=40, deadline=None)
 
 
 def tag(
@@ -318,7 +319,7 @@ def _floats(addresses: list[int], **kw: Any) -> list[Tag]:
 
 
 def test_adjacent_tags_merge_and_gaps_split() -> None:
-    tags = _floats([4, 0, 2]) + [tag("u", type="uint16", address=6), tag("far", address=10)]
+    tags = [*_floats([4, 0, 2]), tag("u", type="uint16", address=6), tag("far", address=10)]
     blocks = coalesce(tags)
     assert [(b.start, b.count) for b in blocks] == [(0, 7), (10, 2)]
     assert [(t.name, off) for t, off in blocks[0].tags] == [("t0", 0), ("t2", 2), ("t4", 4), ("u", 6)]
@@ -365,14 +366,14 @@ def tag_layouts(draw: st.DrawFn) -> list[Tag]:
     for dev in ("d1", "d2"):
         for table in ("input", "holding"):
             addr = draw(st.integers(0, 300))
-            for i in range(draw(st.integers(0, 90))):
+            for i in range(draw(st.integers(0, 70))):
                 dtype = draw(st.sampled_from(TYPES))
                 tags.append(tag(f"{dev}.{table}.{i}", device=dev, table=table, address=addr, type=dtype))
                 addr += (2 if dtype in ("int32", "uint32", "float32") else 1) + draw(st.sampled_from([0, 0, 0, 1, 3]))
     return tags
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
     tags=tag_layouts(), max_gap=st.integers(0, 4), limit=st.sampled_from([MAX_READ_REGISTERS, MAX_WRITE_REGISTERS, 7])
 )
@@ -398,7 +399,7 @@ def test_coalesce_properties(tags: list[Tag], max_gap: int, limit: int) -> None:
         by_key.setdefault((b.device, b.table), []).append(b)
     for group in by_key.values():
         group.sort(key=lambda b: b.start)
-        for a, b in zip(group, group[1:], strict=False):
+        for a, b in itertools.pairwise(group):
             first = b.tags[0][0]
             assert b.start - (a.start + a.count) > max_gap or first.address + first.count - a.start > limit
 

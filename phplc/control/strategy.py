@@ -198,6 +198,8 @@ class Strategy:
         self.acid_pid = make_pid(loops.acid, 100.0 * (1 - s0) * f_tot / self.acid_range)
         self.base_pid = make_pid(loops.base, 100.0 * s0 * f_tot / self.base_range)
         self.ph_pid = make_pid(cfg.strategy.ph_pid, s0)
+        for pid in (self.acid_pid, self.base_pid, self.ph_pid):
+            pid.track(pid.last_output)  # the first scan starts bumplessly from the initial outputs
         self.loop = ShareLoop(self.hybrid)
         self.ff = Feedforward(cfg.strategy.feedforward) if cfg.strategy.feedforward.enabled else None
         self._share = s0
