@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test lint typecheck check bench bench-smoke clean
+.PHONY: setup run test lint typecheck check bench bench-smoke experiments clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -37,6 +37,15 @@ bench: $(STAMP)
 ## The same at tiny sizes, so the benchmarks cannot rot (asserts nothing about speed).
 bench-smoke: $(STAMP)
 	$(BIN)/python bench/run.py --quick
+
+## The paper's experiments at full length; plots and reports into docs/experiments/.
+experiments: $(STAMP)
+	for e in step square compare disturbance; do \
+	  $(BIN)/phplc experiment $$e --out build/experiments/$$e || exit 1; \
+	  mkdir -p docs/experiments; cp build/experiments/$$e/plot.png docs/experiments/$$e.png; \
+	  cp build/experiments/$$e/report.md docs/experiments/$$e.md; \
+	  cp build/experiments/$$e/metrics.json docs/experiments/$$e.json; \
+	done
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

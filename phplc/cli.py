@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -71,6 +72,25 @@ def summary(cfg: Config) -> str:
     return "\n".join(lines)
 
 
+#: After a stop request, how long the scan thread may take to finish its scan before the main thread writes the
+#: safe outputs itself (a hung scan: systemd's watchdog sends SIGTERM, see deploy/phplc@.service).
+STOP_GRACE_S = 5.0
+
+
+def join_scan(worker: threading.Thread, stop: threading.Event, grace_s: float = STOP_GRACE_S) -> bool:
+    """Wait for the scan thread; once ``stop`` is set, at most ``grace_s`` more. False: it did not finish."""
+    deadline: float | None = None
+    while worker.is_alive():
+        worker.join(timeout=0.2)
+        if stop.is_set() and worker.is_alive():
+            now = time.monotonic()
+            if deadline is None:
+                deadline = now + grace_s
+            elif now >= deadline:
+                return False
+    return True
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from .logsetup import configure
     from .scan import ConfigMismatch, status_line, tty
@@ -97,7 +117,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     try:
         engine = service.start()
-    except ConfigMismatch as exc:
+    except (ConfigMismatch, OSError) as exc:  # OSError: the operator or metrics port cannot be bound
         print(f"phplc: {exc}", file=sys.stderr)
         service.stop()
         return 2
@@ -120,21 +140,38 @@ def cmd_run(args: argparse.Namespace) -> int:
         except BaseException as exc:  # surfaced below after safe shutdown
             worker_error.append(exc)
 
-    # The scan runs in a worker so that signals are handled promptly by the main thread.
-    worker = threading.Thread(target=work, name="scan")
+    # The scan runs in a worker so that signals are handled promptly by the main thread. A daemon: a scan that
+    # hangs must not keep the process alive once the main thread has written the safe outputs.
+    worker = threading.Thread(target=work, name="scan", daemon=True)
     worker.start()
-    while worker.is_alive():
-        worker.join(timeout=0.2)
+    finished = join_scan(worker, stop)
+    if not finished:
+        print(f"phplc: the scan did not stop within {STOP_GRACE_S} s; writing safe outputs anyway", file=sys.stderr)
     result = service.stop()
     if tty():
         sys.stderr.write("\n")
     if worker_error:
         raise worker_error[0]
+    if not finished:
+        return 1
     print(
         f"phplc: {result.scans} scans, {result.stats.get('overruns', 0)} overruns, "
         f"log {', '.join(str(p) for p in result.files) or 'off'}, dropped {result.dropped}",
         file=sys.stderr,
     )
+    return 0
+
+
+def cmd_registers(args: argparse.Namespace) -> int:
+    from .operator import register_map, register_map_json
+
+    cfg = _load(args.config)[0] if args.config else None
+    if args.json:
+        print(json.dumps(register_map_json(cfg), indent=2))
+        return 0
+    print(f"{'table':8} {'addr':>5} {'n':>2} {'type':8} {'access':6} {'units':6} name")
+    for r in register_map(cfg):
+        print(f"{r.table:8} {r.address:5d} {r.count:2d} {r.type:8} {r.access:6} {r.units:6} {r.name}")
     return 0
 
 
@@ -153,6 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("config")
     check.set_defaults(func=cmd_check_config)
 
+    regs = sub.add_parser("registers", help="print the operator interface's Modbus register map")
+    regs.add_argument("--config", help="take flow units and setpoint limits from this config")
+    regs.add_argument("--json", action="store_true", help="machine-readable map (name, table, address, type, ...)")
+    regs.set_defaults(func=cmd_registers)
+
     from .replay import add_parser as add_replay_parser
 
     add_replay_parser(sub)
@@ -160,6 +202,10 @@ def build_parser() -> argparse.ArgumentParser:
     from .experiment import add_parser as add_experiment_parser
 
     add_experiment_parser(sub)
+
+    from .autotune import add_parser as add_autotune_parser
+
+    add_autotune_parser(sub)
     return parser
 
 

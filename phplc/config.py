@@ -235,13 +235,14 @@ class HybridConfig(Model):
         4.0, ge=0, description="characterized proportional path: loop gain on the excess-base error (0: off)"
     )
     trim_rate: float = Field(
-        0.003, ge=0, description="fuzzy velocity trim: pH/s of correction demanded at a fuzzy output of 100"
+        0.2, ge=0, description="fuzzy velocity trim: pH/s of correction demanded at a fuzzy output of 100"
     )
     trim_band: float = Field(
         1.0,
         gt=0,
-        description="the trim integrates only while |pH error| is below this (Table 3's mid sets, −1…1): "
-        "far from the setpoint the characterized path alone acts, so the trim does not wind up",
+        description="the trim is armed once |pH error| has come inside this band (Table 3's mid sets, −1…1) after "
+        "start-up or a setpoint change; before that the characterized path alone acts, so an approach does not wind "
+        "the trim up, and once armed it integrates everywhere, so a load change is removed",
     )
     trim_hold_flow_error: float = Field(
         0.05,
@@ -276,7 +277,9 @@ class FeedforwardConfig(Model):
     # the Debye–Hückel–Onsager limiting law; calibrate against the real cells' readings of known standards.
     acid_cell: ConductivityCell = ConductivityCell(lambda0=859.6, kohlrausch_k=448.7)
     base_cell: ConductivityCell = ConductivityCell(lambda0=248.7, kohlrausch_k=117.2)
-    filter_s: float = Field(5.0, gt=0, description="low-pass time constant of the concentration estimates")
+    filter_s: float = Field(
+        20.0, gt=0, description="low-pass time constant of the concentration estimates (filters the cells' noise)"
+    )
 
 
 class PhPidConfig(PidConfig):
@@ -355,6 +358,26 @@ class LoggingConfig(Model):
     level: Literal["debug", "info", "warning", "error"] = "info"
 
 
+class OperatorConfig(Model):
+    """The operator interface: a Modbus TCP server for an HMI (status; setpoint, mode, manual valves). Off by default.
+
+    It binds loopback unless told otherwise: anyone who can reach it can move the valves in MANUAL.
+    """
+
+    enabled: bool = False
+    host: str = Field("127.0.0.1", description="bind address (loopback unless an HMI on another host needs it)")
+    port: int = Field(5021, ge=0, le=65535, description="TCP port (0: any free port)")
+    unit_id: int = Field(1, ge=0, le=255, description="Modbus unit id answered (0: any)")
+
+
+class MetricsConfig(Model):
+    """Prometheus metrics over HTTP (``/metrics``). Off by default."""
+
+    enabled: bool = False
+    host: str = Field("127.0.0.1", description="bind address")
+    port: int = Field(9712, ge=0, le=65535, description="TCP port (0: any free port)")
+
+
 class Config(Model):
     plant: PlantInfo = PlantInfo()
     devices: Annotated[list[Device], Field(min_length=1)]
@@ -368,10 +391,15 @@ class Config(Model):
     safety: SafetyConfig = SafetyConfig()
     record: RecordConfig = RecordConfig()
     logging: LoggingConfig = LoggingConfig()
+    operator: OperatorConfig = OperatorConfig()
+    metrics: MetricsConfig = MetricsConfig()
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Config:
         problems: list[str] = []
+        op, me = self.operator, self.metrics
+        if op.enabled and me.enabled and op.port == me.port != 0 and op.host == me.host:
+            problems.append(f"metrics.port: {me.port} is also the operator interface's port")
         devices = [d.name for d in self.devices]
         if len(set(devices)) != len(devices):
             problems.append("devices: duplicate device names")

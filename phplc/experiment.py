@@ -10,6 +10,7 @@ output directory gets one MCAP per variant, ``metrics.json``, ``plot.png`` and `
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import subprocess
@@ -233,7 +234,7 @@ def run_metrics(run: VariantRun, disturbance_times: Sequence[float]) -> dict[str
     err = [p - s for p, s in zip(ph, sp, strict=True)]
     travel = sum(
         abs(b["acid_valve"] - a["acid_valve"]) + abs(b["base_valve"] - a["base_valve"])
-        for a, b in zip(scans, scans[1:], strict=False)
+        for a, b in itertools.pairwise(scans)
     )
     outside = sum(dt for p, s in zip(ph, sp, strict=True) if s == 7.0 and abs(p - 7.0) > BAND)
     in_band = [abs(p - 7.0) <= SETTLE_BAND for p, s in zip(ph, sp, strict=True) if s == 7.0]

@@ -27,6 +27,7 @@ from array import array
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from types import FrameType
 from typing import Any, Final
@@ -488,9 +489,11 @@ def verify(log: Log, config: Config | None = None, *, config_source: str | None 
 
 
 def _software_version() -> str:
-    from .service import software_version  # the service pulls in the Modbus stack; only needed here
-
-    return software_version()
+    """As ``service.software_version`` (recorded in the metadata), without importing the whole service."""
+    try:
+        return version("phplc")
+    except PackageNotFoundError:
+        return "0+unknown"
 
 
 # -- what-if ----------------------------------------------------------------------------------------------------------

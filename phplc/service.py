@@ -18,6 +18,9 @@ from .config import INPUT_ROLES, Config
 from .io.modbus import TagIO
 from .logread import recover_directory
 from .logsetup import MirrorToRecorder
+from .metrics import MetricsExporter
+from .notify import Notifier, ScanNotifier
+from .operator import OperatorInterface
 from .record import Recorder, RecorderSettings
 from .scan import Clock, ConfigMismatch, RealtimeClock, ScanEngine, prepare_lockstep
 from .schemas import CHANNELS
@@ -64,6 +67,9 @@ class Service:
         self.recorder: Recorder | None = None
         self.engine: ScanEngine | None = None
         self.stop_event = threading.Event()
+        self.notifier = Notifier.from_env()  # no-op unless systemd (or a test) set $NOTIFY_SOCKET
+        self.operator: OperatorInterface | None = None
+        self.metrics: MetricsExporter | None = None
 
     def start(self) -> ScanEngine:
         cfg = self.cfg
@@ -79,6 +85,7 @@ class Service:
         if cfg.record.enabled:
             self.recorder = self._open_recorder()
         self.engine = ScanEngine(cfg, self.io, clock, recorder=self.recorder)
+        self.engine.listeners.append(ScanNotifier(self.notifier, self.engine.first_good_scan))
         self.engine.event(
             0.0,
             "config_loaded",
@@ -89,7 +96,25 @@ class Service:
             period_s=cfg.scan.period_s,
             connected=connected,
         )
+        self._start_interfaces(self.engine)
         return self.engine
+
+    def _start_interfaces(self, engine: ScanEngine) -> None:
+        """The operator interface and the metrics endpoint, each on its own thread (off by default).
+
+        A bind failure raises (OSError) after the links are up: the caller's ``stop`` then makes everything safe.
+        """
+        cfg = self.cfg
+        if cfg.operator.enabled:
+            self.operator = OperatorInterface(cfg, engine)
+            engine.listeners.append(self.operator.publish)
+            port = self.operator.start()
+            engine.event(0.0, "operator_listening", host=cfg.operator.host, port=port, unit_id=cfg.operator.unit_id)
+        if cfg.metrics.enabled:
+            self.metrics = MetricsExporter(cfg, engine, version=software_version())
+            engine.listeners.append(self.metrics.update)
+            port = self.metrics.start()
+            engine.event(0.0, "metrics_listening", host=cfg.metrics.host, port=port)
 
     def _open_recorder(self) -> Recorder:
         prefix = self.cfg.plant.name
@@ -136,6 +161,12 @@ class Service:
         engine = self.engine
         failures: list[str] = []
         stats: dict[str, Any] = {}
+        self.notifier.stopping("stopping: writing safe outputs")
+        try:
+            if self.operator is not None:  # no operator request may arrive once the safe outputs are written
+                self.operator.stop()
+        except Exception as exc:
+            self.log.error("shutdown_error", error=str(exc))
         try:
             if engine is not None:
                 failures = engine.write_safe_outputs()
@@ -155,6 +186,12 @@ class Service:
             dropped = self.recorder.dropped
             failure = self.recorder.failed
         self.io.close()
+        try:
+            if self.metrics is not None:
+                self.metrics.stop()
+        except Exception as exc:
+            self.log.error("shutdown_error", error=str(exc))
+        self.notifier.close()
         if failures:
             self.log.error("safe_outputs_not_written", failures=failures)
         return RunSummary(int(stats.get("scans", 0)), stats, files, dropped, failure)

@@ -142,11 +142,13 @@ class ShareLoop:
     makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape.
     """
 
-    __slots__ = ("cfg", "trim")
+    __slots__ = ("_armed", "_setpoint", "cfg", "trim")
 
     def __init__(self, cfg: HybridConfig) -> None:
         self.cfg = cfg
         self.trim = 0.0
+        self._armed = False  # the error has been inside trim_band since start-up / the last setpoint change
+        self._setpoint = NAN
 
     def step(
         self,
@@ -159,8 +161,10 @@ class ShareLoop:
         hold: bool,
     ) -> float:
         """``hold``: the flows do not follow their setpoints (start-up, saturation, override): do not integrate.
-        Nor does the trim integrate outside ``trim_band``: once the tank is neutral, history does not matter (the
-        invariants are linear), so what the trim must learn is only the model's error near the setpoint."""
+        After start-up or a setpoint change the trim waits until the error first comes inside ``trim_band``: during
+        that approach the characterized path does the work (once the tank is neutral its history does not matter,
+        the invariants are linear), so integrating would only wind up. Once armed it integrates everywhere, so a
+        load change that the proportional path cannot remove is removed."""
         cfg = self.cfg
         # The characterizer lives on the aqueous pH scale; a garbled but finite reading must not overflow 10**pH.
         ph = min(max(ph, 0.0), 14.0)
@@ -169,7 +173,12 @@ class ShareLoop:
         p = (cfg.proportional_gain * (x_sp - x) + x_sp) / excess_per_share
         e = setpoint - ph
         g = (x_sp - x) / (excess_per_share * e) if abs(e) > 1e-06 else titration_slope(setpoint, excess_per_share)
-        hold = hold or abs(e) >= cfg.trim_band
+        if setpoint != self._setpoint:
+            self._setpoint = setpoint
+            self._armed = False
+        if abs(e) < cfg.trim_band:
+            self._armed = True
+        hold = hold or not self._armed
         old = self.trim
         trim = old if hold else old + cfg.trim_rate * (u / 100.0) * g * dt
         # Anti-windup: integrating may not push the share beyond its limits, but the clamp never moves the trim to
