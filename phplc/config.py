@@ -235,7 +235,7 @@ class HybridConfig(Model):
         4.0, ge=0, description="characterized proportional path: loop gain on the excess-base error (0: off)"
     )
     trim_rate: float = Field(
-        0.2, ge=0, description="fuzzy velocity trim: pH/s of correction demanded at a fuzzy output of 100"
+        0.05, ge=0, description="fuzzy velocity trim: pH/s of correction demanded at a fuzzy output of 100"
     )
     trim_band: float = Field(
         1.0,

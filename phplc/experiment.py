@@ -292,7 +292,8 @@ def evaluate(targets: Sequence[Target], metrics: Mapping[str, Any]) -> list[dict
     out = []
     for tg in targets:
         value = lookup(metrics, tg.metric)
-        ok = None if value is None else bool(ops[tg.op](float(value), tg.value))
+        # No value means the event never happened (e.g. the pH never settled): the target is missed.
+        ok = False if value is None else bool(ops[tg.op](float(value), tg.value))
         out.append({**tg.model_dump(), "measured": value, "met": ok})
     return out
 
@@ -338,7 +339,7 @@ def plot(runs: Sequence[VariantRun], path: Path, title: str) -> None:
 
 def _fmt(v: Any) -> str:
     if v is None:
-        return "—"
+        return "never"
     if isinstance(v, bool):
         return "yes" if v else "no"
     if isinstance(v, float):
@@ -490,7 +491,7 @@ def _cmd(args: argparse.Namespace) -> int:
             print(f"{exc.source}: {problem}", file=sys.stderr)
         return 2
     for r in doc["targets"]:
-        state = "n/a" if r["met"] is None else ("met" if r["met"] else "MISSED")
+        state = "met" if r["met"] else "MISSED"
         print(f"{r['label']:55} {_fmt(r['measured']):>10} {r['op']} {r['value']:g}  {state}")
     print(f"written: {args.out}/metrics.json, plot.png, report.md")
     return 0

@@ -16,7 +16,6 @@ from threading import Thread
 from typing import TYPE_CHECKING, Any
 from wsgiref.simple_server import WSGIServer
 
-import structlog
 from prometheus_client import CollectorRegistry, Counter, Histogram, start_http_server
 from prometheus_client.metrics_core import (
     CounterMetricFamily,
@@ -67,7 +66,6 @@ class MetricsExporter:
             "phplc_comm_error_scans", "Scans in which a read or the output write failed", registry=reg
         )
         reg.register(_StateCollector(self))
-        self.log = structlog.get_logger("phplc.metrics").bind(plant=cfg.plant.name)
         self._rec: dict[str, Any] | None = None
         self._server: WSGIServer | None = None
         self._thread: Thread | None = None
@@ -92,7 +90,6 @@ class MetricsExporter:
         """Serve ``/metrics`` from a daemon thread; returns the bound port."""
         self._server, self._thread = start_http_server(self.port, addr=self.host, registry=self.registry)
         self.port = int(self._server.server_port)
-        self.log.info("metrics_listening", host=self.host, port=self.port)
         return self.port
 
     def stop(self) -> None:

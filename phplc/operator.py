@@ -90,7 +90,7 @@ class Register:
 
     def encode(self, value: float) -> list[int]:
         if self.type == "float32":
-            v = value if math.isnan(value) else min(max(value, -3.4e38), 3.4e38)
+            v = min(max(value, -3.4e38), 3.4e38) if math.isfinite(value) else value  # NaN, ±inf exist in float32
             data = struct.pack(">f", v)
         else:
             hi = 0xFFFF if self.type == "uint16" else 0xFFFFFFFF
@@ -420,7 +420,6 @@ class OperatorInterface:
             raise TimeoutError("operator interface did not start")
         if self._error is not None:
             raise self._error
-        self.log.info("operator_listening", host=self.host, port=self.port, unit_id=self.unit_id)
         return self.port
 
     def _main(self) -> None:

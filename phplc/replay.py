@@ -319,8 +319,9 @@ def summarize(log: Log) -> dict[str, Any]:
         mode_prev = str(m.get("mode"))
         overruns = max(overruns, int(_num(m.get("overruns"), 0.0)))
         missed += int(_num(m.get("missed"), 0.0))
-        lat.append(_num(m.get("lat_ms")))
-        exe.append(_num(m.get("exec_ms")))
+        for values, key in ((lat, "lat_ms"), (exe, "exec_ms")):
+            if math.isfinite(value := _num(m.get(key))):
+                values.append(value)
         x = m.get("x", {})
         v = x.get("ph")
         if v is None:

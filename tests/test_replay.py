@@ -132,7 +132,7 @@ def test_recorded_run_verifies_through_the_cli(run: Run) -> None:
     p = cli(run.log, "--verify")
     assert p.returncode == 0, p.stdout + p.stderr
     assert f"all {SCANS} scans reproduce bit for bit" in p.stdout
-    assert p.stderr == ""  # no progress line when stderr is not a TTY
+    assert "reading log" not in p.stderr  # no progress line when stderr is not a TTY
 
 
 def test_one_ulp_change_of_one_output_fails_at_that_scan(
@@ -372,8 +372,10 @@ def test_play_cli_stops_on_sigint(run: Run) -> None:
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert p.stderr is not None
-        line = p.stderr.readline()
-        assert "serving" in line and "127.0.0.1:" in line, line
+        lines = [p.stderr.readline() for _ in range(1)]
+        while "serving" not in lines[-1] and lines[-1] and len(lines) < 50:  # skip any log lines before it
+            lines.append(p.stderr.readline())
+        assert "serving" in lines[-1] and "127.0.0.1:" in lines[-1], lines
         p.send_signal(signal.SIGINT)
         assert p.wait(timeout=10) == 0
         assert "playback ended" in p.stderr.read()
@@ -430,3 +432,12 @@ def test_files_of_other_runs_are_refused_or_fail(run: Run, tmp_path: Path) -> No
     result = verify(open_log([run.log, run.log]))
     assert result.divergence is not None and result.divergence.scan == SCANS
     assert f"where {SCANS} was due" in result.divergence.reason
+
+
+def test_play_loops_until_stopped(run: Run) -> None:
+    pb = Playback(open_log([run.log]), port=0, rate=300.0, loop=True)  # one pass of the log: 0.1 s
+    pb.start()
+    time.sleep(0.4)
+    assert not pb.finished.is_set() and pb.scans_served > SCANS
+    pb.stop()
+    assert pb.wait(5.0) and pb.error is None

@@ -181,7 +181,7 @@ def test_rate_limited_value_stays_in_limits_and_never_moves_faster_than_the_rate
         out = b.step(t, dt)
         assert 2.0 <= out.target <= 12.0 and 2.0 <= out.value <= 12.0
         if last is not None:
-            assert abs(out.value - last) <= rate * dt * (1 + 1e-12)
+            assert abs(out.value - last) <= rate * dt + 1e-12  # up to rounding of the value itself
             # It moves at full rate towards the target or reaches it.
             assert out.value == out.target or abs(abs(out.value - last) - rate * dt) <= 1e-9
         last = out.value

@@ -208,7 +208,8 @@ class Pid:
             elif kd == 0.0:
                 tracking_time = kp / ki  # Ti
             else:
-                tracking_time = math.sqrt((kp / ki) * (kd / kp))  # sqrt(Ti·Td)
+                # sqrt(Ti·Td) = sqrt(Kd/Ki); a derivative gain so small that this underflows acts like none.
+                tracking_time = math.sqrt(kd / ki) or kp / ki
         if not (tracking_time > 0.0):
             raise ValueError(f"PID tracking_time must be positive, got {tracking_time!r}")
         self.kp = float(kp)

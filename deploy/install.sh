@@ -1,0 +1,112 @@
+#!/bin/sh
+# Install phplc as a systemd service: a virtualenv under $PREFIX with the package from this source tree, the unit
+# files, example configs (never overwriting existing ones) and docs/deploy.md. Prints what it does.
+#
+#   sudo deploy/install.sh                           # onto this machine, then: systemctl daemon-reload
+#   DESTDIR=/tmp/stage deploy/install.sh             # into a staging root (packaging); never calls systemctl
+#
+# Environment:
+#   DESTDIR    staging root, default empty (install into /)
+#   PREFIX     install prefix, default /opt/phplc (the unit files expect /opt/phplc/venv/bin/phplc)
+#   PYTHON     interpreter for the virtualenv (>= 3.11), default python3
+#   PIP_ARGS   extra pip install arguments, e.g. "--no-index --find-links /media/wheels" on an offline site
+#
+# A virtualenv is not relocatable: with DESTDIR set, the entry points' #! lines and the activate scripts are
+# rewritten to the final $PREFIX path, and the venv links to this machine's $PYTHON, which the target must have
+# at the same path (build the staging root on the same OS image as the target).
+set -eu
+
+DESTDIR=${DESTDIR:-}
+PREFIX=${PREFIX:-/opt/phplc}
+PYTHON=${PYTHON:-python3}
+PIP_ARGS=${PIP_ARGS:-}
+
+SRC=$(cd "$(dirname "$0")/.." && pwd)
+VENV="$DESTDIR$PREFIX/venv"
+UNITS="$DESTDIR/etc/systemd/system"
+CONF="$DESTDIR/etc/phplc"
+DOC="$DESTDIR$PREFIX/share/doc"
+
+say() { printf 'install: %s\n' "$*"; }
+
+case "$PREFIX" in
+/*) ;;
+*)
+    echo "install: PREFIX must be an absolute path, got '$PREFIX'" >&2
+    exit 2
+    ;;
+esac
+"$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' || {
+    echo "install: $PYTHON is older than Python 3.11" >&2
+    exit 2
+}
+
+say "virtualenv $VENV ($("$PYTHON" -c 'import sys; print(sys.executable, sys.version.split()[0])'))"
+"$PYTHON" -m venv "$VENV"
+say "pip install $SRC${PIP_ARGS:+ ($PIP_ARGS)}"
+# shellcheck disable=SC2086  # PIP_ARGS is a list of words
+"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check $PIP_ARGS "$SRC"
+
+if [ -n "$DESTDIR" ]; then
+    final="$PREFIX/venv"
+    for f in "$VENV"/bin/*; do
+        [ -f "$f" ] && [ ! -L "$f" ] || continue
+        if head -n 1 "$f" | grep -q "^#!$VENV/bin/"; then
+            sed -i "1s|^#!$VENV/bin/|#!$final/bin/|" "$f"
+        elif grep -q "$VENV" "$f" 2>/dev/null && grep -Iq . "$f"; then
+            sed -i "s|$VENV|$final|g" "$f"
+        fi
+    done
+    say "rewrote $VENV -> $final in the venv's scripts"
+fi
+
+mkdir -p "$UNITS" "$CONF" "$DOC"
+for unit in phplc@.service plant-emulator.service; do
+    install -m 0644 "$SRC/deploy/$unit" "$UNITS/$unit"
+    say "unit $UNITS/$unit"
+done
+
+# The emulator instance talks to plant-emulator.service, which runs in real time: start after it, and scan on the
+# real-time clock (config/emulator.toml is written for lockstep runs from tests and `phplc experiment`).
+dropin="$UNITS/phplc@emulator.service.d/10-emulator.conf"
+if [ -e "$dropin" ]; then
+    say "kept existing $dropin"
+else
+    mkdir -p "$(dirname "$dropin")"
+    cat >"$dropin" <<EOF
+# Installed by deploy/install.sh: phplc@emulator runs against plant-emulator.service (real time).
+[Unit]
+Wants=plant-emulator.service
+After=plant-emulator.service
+
+[Service]
+ExecStart=
+ExecStart=$PREFIX/venv/bin/phplc run --config /etc/phplc/%i.toml --log-dir /var/lib/phplc/%i --clock realtime
+EOF
+    chmod 0644 "$dropin"
+    say "drop-in $dropin"
+fi
+
+for name in emulator.toml plc-example.toml plant.toml; do
+    if [ -e "$CONF/$name" ]; then
+        say "kept existing $CONF/$name"
+    else
+        install -m 0644 "$SRC/config/$name" "$CONF/$name"
+        say "config $CONF/$name"
+    fi
+done
+
+install -m 0644 "$SRC/docs/deploy.md" "$DOC/deploy.md"
+say "doc $DOC/deploy.md"
+
+if [ -z "$DESTDIR" ] && [ -d /run/systemd/system ] && command -v systemctl >/dev/null 2>&1; then
+    systemctl daemon-reload
+    say "systemctl daemon-reload"
+fi
+
+cat <<EOF
+install: done. Next steps (docs/deploy.md):
+  $PREFIX/venv/bin/phplc check-config /etc/phplc/NAME.toml
+  systemctl enable --now plant-emulator phplc@emulator     # against the emulator
+  systemctl enable --now phplc@NAME                        # against real PLC I/O, /etc/phplc/NAME.toml
+EOF
