@@ -205,7 +205,11 @@ def test_cli_sigterm_writes_safe_outputs_and_finishes_the_log(tmp_path: Path) ->
             stderr=subprocess.PIPE,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
-        time.sleep(3.0)
+        deadline = time.monotonic() + 60  # wait until it is scanning and recording (bounded), then a little more
+        while not any(p.stat().st_size > 0 for p in (tmp_path / "logs").glob("pilot-*.mcap")):
+            assert proc.poll() is None and time.monotonic() < deadline, "phplc did not start recording"
+            time.sleep(0.1)
+        time.sleep(2.0)
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=30)
         assert proc.returncode == 0, stderr

@@ -347,8 +347,8 @@ def test_bumpless_return_from_failsafe(kind: str) -> None:
 # --- determinism ------------------------------------------------------------------------------------------------
 
 
-def bits(y: ControllerOutputs) -> tuple[Any, ...]:
-    """Every field of the outputs, floats as their 8 bytes (NaN == NaN, 0.0 != -0.0)."""
+def bits(y: ControllerOutputs | StrategyOutput) -> tuple[Any, ...]:
+    """Every field of the outputs, nested ones too, floats as their 8 bytes (NaN == NaN, 0.0 != -0.0)."""
 
     def conv(v: Any) -> Any:
         if isinstance(v, float):
@@ -473,10 +473,14 @@ def test_controller_outputs_within_limits_for_any_input(kind: str, seq: list[tup
         assert math.isfinite(y.setpoint.value) and c.cfg.setpoint.min <= y.setpoint.value <= c.cfg.setpoint.max
 
 
-def test_a_garbled_but_finite_ph_does_not_stop_the_strategy() -> None:
-    for kind in KINDS:
-        s = strategy(kind)
-        for ph in (3.4e38, -3.4e38, 1e300, 400.0, -400.0):
-            check_strategy_output(s, s.step(ProcessInputs(ph, 0.25, 0.5), 7.0, DT))
-        high = follow(s, 1e30, 50)[-1]
-        assert high.base_share == (s.ph_pid.output_limits[0] if kind == "pid" else s.hybrid.share_min)
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_garbled_but_finite_ph_acts_as_the_end_of_the_scale(kind: str) -> None:
+    """A float32 register read with the wrong word order, say, on a tag without valid limits: no overflow."""
+    s = strategy(kind)
+    for ph in (3.4e38, -3.4e38, 1e300, -1e308, 1e308, 400.0, -400.0):
+        check_strategy_output(s, s.step(ProcessInputs(ph, 0.25, 0.5), 7.0, DT))
+    high, at_14 = strategy(kind), strategy(kind)
+    for _ in range(50):
+        a, b = follow(high, 1e30, 1)[0], follow(at_14, 14.0, 1)[0]
+        assert bits(a) == bits(b)
+    assert a.base_share < s.hybrid.initial_base_share

@@ -25,6 +25,8 @@ from .pid import Pid, PidOutput
 
 LN10 = math.log(10.0)
 NAN = math.nan
+#: mol/L: below this the feed concentration estimates are too small to scale the share loop by.
+MIN_EXCESS_PER_SHARE = 1e-9
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,9 +76,9 @@ def excess_base(ph: float) -> float:
     """The titration characterizer: excess strong base [OH⁻] − [H⁺] (mol/L) of a solution at ``ph``.
 
     For a strong acid–strong base mix it is linear in the reagent ratio, which makes the loop linear where the pH
-    scale is not. Sulfate is not quite that: on the alkaline side the match is exact to ~1e-5 above pH 9, but below
-    pH 6 part of the acid is buffered as HSO4⁻, so the true excess acid is larger by [HSO4⁻] ≈ α·h/(K2 + h)
-    (about 2.4× at the nominal operating point, ~0.4 pH); the fuzzy trim removes the resulting offset.
+    scale is not. Sulfate is not quite that: its error is [HSO4⁻] ≈ α·h/(K2 + h), under 2e-4 relative above pH 9
+    (falling 100× per pH unit), but below pH 6 the true excess acid is ~2.4× what this says at the nominal mix
+    (~0.4 pH); the fuzzy trim removes the resulting offset.
     """
     return float(10.0 ** (ph - 14.0) - 10.0 ** (-ph))
 
@@ -242,23 +244,25 @@ class Strategy:
                 self._ff_share = min(max(ff_share, h.share_min), h.share_max)
         base = self._ff_share if math.isfinite(self._ff_share) else h.initial_base_share
         excess_per_share = h.excess_per_share
-        if self.ff is not None and math.isfinite(c1) and math.isfinite(c2) and c2 + 2.0 * c1 > 0.0:
+        # Floored: from (near-)water readings E is tiny, and the P path's 1/E would overflow to inf − inf = NaN.
+        if self.ff is not None and math.isfinite(c1) and math.isfinite(c2) and c2 + 2.0 * c1 >= MIN_EXCESS_PER_SHARE:
             excess_per_share = c2 + 2.0 * c1
 
         u = NAN
         ph_out: PidOutput | None = None
         holding = not math.isfinite(x.ph)
+        ph = min(max(x.ph, 0.0), 14.0)  # garbled but finite: the PID's and the characterizer's math must not overflow
         if not holding:
             # While safety overrides the valves the share reaches no valve: integrating it would wind up.
             if self.kind == "pid":
                 if applied is not None:
                     self.ph_pid.track(self._share)  # hold the share, re-seed the integral for a bumpless return
-                ph_out = self.ph_pid.step(setpoint, x.ph, dt)
+                ph_out = self.ph_pid.step(setpoint, ph, dt)
                 self._share = ph_out.output
             else:
-                u = self.fuzzy.step(setpoint - x.ph).output
+                u = self.fuzzy.step(setpoint - ph).output
                 hold = applied is not None or self._flows_off_setpoint(x)
-                self._share = self.loop.step(u, x.ph, setpoint, base, excess_per_share, dt, hold)
+                self._share = self.loop.step(u, ph, setpoint, base, excess_per_share, dt, hold)
         share = self._share
         f_tot = h.total_flow
         acid_sp, base_sp = (1.0 - share) * f_tot, share * f_tot

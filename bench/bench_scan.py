@@ -1,0 +1,167 @@
+"""Scan engine against the emulator process over TCP: lockstep overhead vs the protocol floor, real-time timing,
+a naive sleep loop's drift for contrast, and memory growth over a long lockstep run."""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import structlog  # noqa: E402
+from pymodbus.client import ModbusTcpClient  # noqa: E402
+
+from bench_emulator import start_emulator  # noqa: E402
+from phplc.config import Config, load_config, parse_config  # noqa: E402
+from phplc.service import Service  # noqa: E402
+
+
+def config(port: int, log_dir: Path, **scan: Any) -> Config:
+    data = load_config(ROOT / "config" / "emulator.toml").model_dump(mode="json")
+    data["devices"][0]["port"] = port
+    data["record"]["directory"] = str(log_dir)
+    data["scan"].update(scan)
+    data["scan"]["stats_interval_s"] = 1e6
+    return parse_config(data, "bench")
+
+
+def bare_steps(client: ModbusTcpClient, n: int, counter: int) -> float:
+    t0 = time.perf_counter()
+    for k in range(n):
+        client.read_input_registers(0, count=14, device_id=1)
+        client.write_registers(0, [0x41C8, 0, 0x4248, 0, (counter + k + 1) % 65536], device_id=1)
+    return (time.perf_counter() - t0) / n
+
+
+def rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def lockstep(quick: bool, work: Path) -> dict[str, float]:
+    proc, port = start_emulator()
+    try:
+        svc = Service(config(port, work / "lockstep"))
+        engine = svc.start()
+        client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
+        assert client.connect()
+        n = 300 if quick else 3000
+        bare, full = [], []
+        for _ in range(3 if quick else 7):  # interleaved, side by side
+            counter = engine.clock.counter  # type: ignore[attr-defined]
+            bare.append(bare_steps(client, n, counter))
+            engine.clock.counter = (counter + n) % 65536  # type: ignore[attr-defined]
+            t0 = time.perf_counter()
+            for _ in range(n):
+                engine.scan_once()
+            full.append((time.perf_counter() - t0) / n)
+        client.close()
+        # memory: RSS after 10 % and at the end of a long run
+        long_n = 5000 if quick else 100_000
+        rss_at = {}
+        for k in range(long_n):
+            engine.scan_once()
+            if k + 1 in (long_n // 10, long_n):
+                rss_at[k + 1] = rss_mb()
+        result = svc.stop()
+        a, b = statistics.median(bare), statistics.median(full)
+        return {
+            "lockstep_bare_us_per_step": a * 1e6,
+            "lockstep_scan_us": b * 1e6,
+            "lockstep_overhead_ratio": b / a,
+            "lockstep_scans_per_s": 1 / b,
+            "rss_growth_mb": rss_at[long_n] - rss_at[long_n // 10],
+            "rss_scans": float(long_n),
+            "lockstep_dropped": float(result.dropped),
+        }
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+def realtime(period: float, duration: float, work: Path) -> dict[str, float]:
+    proc, port = start_emulator_realtime()
+    try:
+        svc = Service(config(port, work / f"rt{period}", clock="realtime", period_s=period))
+        engine = svc.start()
+        t0 = time.monotonic()
+        svc.run(duration)
+        elapsed = time.monotonic() - t0
+        stats = engine.stats.summary()
+        svc.stop()
+        expected = int(duration / period)
+        counted = stats["scans"] + stats["missed_periods"]
+        return {
+            "latency_p99_ms": stats["latency_p99_ms"],
+            "latency_max_ms": stats["latency_max_ms"],
+            "exec_p99_ms": stats["exec_p99_ms"],
+            "overruns": stats["overruns"],
+            "missed_scans": float(expected - counted),
+            "elapsed_s": elapsed,
+        }
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+def start_emulator_realtime() -> tuple[Any, int]:
+    import subprocess
+
+    port_file = Path(tempfile.mkdtemp()) / "port"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "plant_emulator.cli",
+            "--log-level",
+            "warning",
+            "serve",
+            "--port",
+            "0",
+            "--port-file",
+            str(port_file),
+        ],
+        cwd=ROOT,
+    )
+    deadline = time.monotonic() + 30
+    while not (port_file.exists() and port_file.read_text().strip()):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError("emulator did not start")
+        time.sleep(0.05)
+    return proc, int(port_file.read_text())
+
+
+def naive_drift_ms(period: float, duration: float) -> float:
+    """A ``sleep(period)`` loop doing a little work: how far behind the schedule it ends up."""
+    n = int(duration / period)
+    t0 = time.monotonic()
+    for _ in range(n):
+        sum(range(2000))  # ~the work of a scan's control step
+        time.sleep(period)
+    return (time.monotonic() - t0 - n * period) * 1000.0
+
+
+def run(quick: bool = False) -> dict[str, float]:
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(40))
+    work = Path(tempfile.mkdtemp(prefix="phplc-bench-"))
+    out = lockstep(quick, work)
+    for period, duration, tag in ((0.1, 3.0 if quick else 60.0, "100"), (0.01, 2.0 if quick else 20.0, "10")):
+        rt = realtime(period, duration, work)
+        out[f"rt_latency_p99_ms_{tag}"] = rt["latency_p99_ms"]
+        out[f"rt_latency_max_ms_{tag}"] = rt["latency_max_ms"]
+        out[f"rt_exec_p99_ms_{tag}"] = rt["exec_p99_ms"]
+        out[f"rt_overruns_{tag}"] = rt["overruns"]
+        out[f"rt_missed_scans_{tag}"] = rt["missed_scans"]
+    out["naive_drift_ms_100"] = naive_drift_ms(0.1, 3.0 if quick else 60.0)
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(run("--quick" in sys.argv), indent=2))
