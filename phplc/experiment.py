@@ -300,10 +300,13 @@ def evaluate(targets: Sequence[Target], metrics: Mapping[str, Any]) -> list[dict
 
 # -- outputs ----------------------------------------------------------------------------------------------------------
 def plot(runs: Sequence[VariantRun], path: Path, title: str) -> None:
-    import matplotlib
+    try:
+        import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise ConfigError(str(path), [f"plotting needs matplotlib: pip install 'phplc[plot]' ({exc})"]) from exc
 
     fig, axes = plt.subplots(3, 1, figsize=(11, 9), sharex=True)
     for k, run in enumerate(runs):

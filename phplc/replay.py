@@ -642,8 +642,11 @@ def plot(
     """Three stacked panels like the paper's Figs. 10–12: pH and setpoint; flows and flow setpoints; valve outputs
     and positions. FAILSAFE and MANUAL periods are shaded; a what-if's valve outputs are overlaid dashed.
     Returns the number of scans plotted."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazily: matplotlib costs half a second to import
-    from matplotlib.figure import Figure
+    try:  # lazily: matplotlib costs half a second to import, and is an optional extra
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError as exc:
+        raise ReplayError(f"--plot needs matplotlib: pip install 'phplc[plot]' ({exc})") from exc
 
     cols: dict[str, list[float]] = {name: [] for name, _ in _PLOT_FIELDS}
     times: list[float] = []

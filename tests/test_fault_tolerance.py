@@ -145,6 +145,7 @@ class EmulatorProcess:
         self.seed = seed
         self.port = 0
         self.proc: subprocess.Popen[bytes] | None = None
+        self.extra_args: list[str] = []  # more ``serve`` options (scenario, plant overrides)
         self._n = 0
 
     def start(self) -> int:
@@ -153,6 +154,7 @@ class EmulatorProcess:
         cmd = [sys.executable, "-m", "plant_emulator.cli", "--log-level", "warning", "serve"]
         cmd += ["--port", str(self.port), "--port-file", str(port_file), "--seed", str(self.seed)]
         cmd += ["--lockstep"] if self.lockstep else []
+        cmd += self.extra_args
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 30
         while not (port_file.exists() and port_file.read_text().strip()):

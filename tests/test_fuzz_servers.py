@@ -146,10 +146,21 @@ def stalled_clients(port: int) -> Iterator[list[socket.socket]]:
             s.close()
 
 
-def fuzz(port: int, seed: int, check: Callable[[], None], protected: frozenset[int] = frozenset()) -> Fuzzer:
+def fuzz(
+    port: int,
+    seed: int,
+    check: Callable[[], None],
+    protected: frozenset[int] = frozenset(),
+    plausible: Callable[[np.random.Generator, int], bytes] | None = None,
+) -> Fuzzer:
+    """``plausible``: a generator of well-formed writes a real client might send, mixed in at one frame in ten
+    (random frames are almost never accepted, so they alone would not exercise what an accepted write does)."""
     fuzzer = Fuzzer(port)
+    rng = np.random.default_rng(seed)
     with stalled_clients(port):
-        for i, (frame, request) in enumerate(fuzz_frames(np.random.default_rng(seed), FRAMES, protected)):
+        for i, (frame, request) in enumerate(fuzz_frames(rng, FRAMES, protected)):
+            if plausible is not None and i % 10 == 9:
+                frame, request = plausible(rng, i & 0xFFFF), True
             fuzzer.send(frame, request)
             if (i + 1) % CHECK_EVERY == 0:
                 fuzzer.close()
@@ -201,6 +212,13 @@ def test_emulator_survives_10k_fuzzed_frames_and_answers_correctly(make_emulator
     assert device.counters.rejected > 1000  # most of it was refused, as it should be
 
 
+def operator_write(rng: np.random.Generator, tid: int) -> bytes:
+    """Setpoint, manual valves and mode request in one write, each sometimes out of range."""
+    sp, acid, base = rng.uniform(0.0, 14.0), rng.uniform(-20.0, 120.0), rng.uniform(-20.0, 120.0)
+    mode = int(rng.choice([1, 2, 2, 3]))
+    return mbap(tid, struct.pack(">BHHBfffH", 16, 0, 7, 14, sp, acid, base, mode))
+
+
 def test_operator_interface_survives_10k_fuzzed_frames_and_the_valves_stay_bounded(
     make_emulator: EmulatorFactory, tmp_path: Path
 ) -> None:
@@ -234,9 +252,9 @@ def test_operator_interface_survives_10k_fuzzed_frames_and_the_valves_stay_bound
             finally:
                 client.close()
 
-        fuzzer = fuzz(operator.port, seed=202, check=check)
-        print(operator.counters.writes, operator.counters.rejected, operator.counters.reads)
+        fuzzer = fuzz(operator.port, seed=202, check=check, plausible=operator_write)
         assert fuzzer.answered > FRAMES // 3 and operator.counters.rejected > 1000
+        assert operator.counters.writes > 50  # accepted writes did reach the program
     finally:
         summary = svc.stop()
     assert summary.scans == len(records) > FRAMES // CHECK_EVERY
@@ -245,4 +263,5 @@ def test_operator_interface_survives_10k_fuzzed_frames_and_the_valves_stay_bound
             v = rec[valve]
             assert isinstance(v, float) and 0.0 <= v <= 100.0
         assert rec["mode"] in ("auto", "manual", "failsafe")
+    assert {"auto", "manual"} <= {rec["mode"] for rec in records}
 
