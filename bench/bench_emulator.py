@@ -8,41 +8,15 @@ from __future__ import annotations
 
 import json
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 from pymodbus.client import ModbusTcpClient
 
+from plant_emulator.process import EmulatorProcess
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def start_emulator() -> tuple[subprocess.Popen[bytes], int]:
-    port_file = Path(tempfile.mkdtemp()) / "port"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "plant_emulator.cli",
-            "--log-level",
-            "warning",
-            "serve",
-            "--lockstep",
-            "--port",
-            "0",
-            "--port-file",
-            str(port_file),
-        ],
-        cwd=ROOT,
-    )
-    deadline = time.monotonic() + 30
-    while not (port_file.exists() and port_file.read_text().strip()):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError("emulator did not start")
-        time.sleep(0.05)
-    return proc, int(port_file.read_text())
 
 
 def steps_per_s(client: ModbusTcpClient, n: int, start: int) -> float:
@@ -57,9 +31,8 @@ def steps_per_s(client: ModbusTcpClient, n: int, start: int) -> float:
 
 
 def run(quick: bool = False) -> dict[str, float]:
-    proc, port = start_emulator()
-    try:
-        client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
+    with EmulatorProcess("--lockstep") as emu:
+        client = ModbusTcpClient("127.0.0.1", port=emu.port, timeout=2, retries=0)
         assert client.connect()
         n = 200 if quick else 2000
         counter = 0
@@ -68,10 +41,7 @@ def run(quick: bool = False) -> dict[str, float]:
             rates.append(steps_per_s(client, n, counter))
             counter += n
         client.close()
-        return {"emulator_lockstep_steps_per_s": statistics.median(rates)}
-    finally:
-        proc.terminate()
-        proc.wait(timeout=20)
+    return {"emulator_lockstep_steps_per_s": statistics.median(rates)}
 
 
 if __name__ == "__main__":

@@ -18,9 +18,9 @@ sys.path.insert(0, str(ROOT))
 import structlog  # noqa: E402
 from pymodbus.client import ModbusTcpClient  # noqa: E402
 
-from bench_emulator import start_emulator  # noqa: E402
 from phplc.config import Config, load_config, parse_config  # noqa: E402
 from phplc.service import Service  # noqa: E402
+from plant_emulator.process import EmulatorProcess  # noqa: E402
 
 
 def config(port: int, log_dir: Path, **scan: Any) -> Config:
@@ -46,8 +46,8 @@ def rss_mb() -> float:
 
 
 def lockstep(quick: bool, work: Path) -> dict[str, float]:
-    proc, port = start_emulator()
-    try:
+    with EmulatorProcess("--lockstep") as emu:
+        port = emu.port
         svc = Service(config(port, work / "lockstep"))
         engine = svc.start()
         client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
@@ -81,15 +81,11 @@ def lockstep(quick: bool, work: Path) -> dict[str, float]:
             "rss_scans": float(long_n),
             "lockstep_dropped": float(result.dropped),
         }
-    finally:
-        proc.terminate()
-        proc.wait(timeout=20)
 
 
 def realtime(period: float, duration: float, work: Path) -> dict[str, float]:
-    proc, port = start_emulator_realtime()
-    try:
-        svc = Service(config(port, work / f"rt{period}", clock="realtime", period_s=period))
+    with EmulatorProcess() as emu:
+        svc = Service(config(emu.port, work / f"rt{period}", clock="realtime", period_s=period))
         engine = svc.start()
         t0 = time.monotonic()
         svc.run(duration)
@@ -106,36 +102,6 @@ def realtime(period: float, duration: float, work: Path) -> dict[str, float]:
             "missed_scans": float(expected - counted),
             "elapsed_s": elapsed,
         }
-    finally:
-        proc.terminate()
-        proc.wait(timeout=20)
-
-
-def start_emulator_realtime() -> tuple[Any, int]:
-    import subprocess
-
-    port_file = Path(tempfile.mkdtemp()) / "port"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "plant_emulator.cli",
-            "--log-level",
-            "warning",
-            "serve",
-            "--port",
-            "0",
-            "--port-file",
-            str(port_file),
-        ],
-        cwd=ROOT,
-    )
-    deadline = time.monotonic() + 30
-    while not (port_file.exists() and port_file.read_text().strip()):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError("emulator did not start")
-        time.sleep(0.05)
-    return proc, int(port_file.read_text())
 
 
 def naive_drift_ms(period: float, duration: float) -> float:

@@ -1,8 +1,8 @@
 """``make run``: the main job on a desk — the plant emulator and phplc over Modbus TCP, recorded to logs/.
 
-Starts ``plant-emulator serve --lockstep`` as its own process on a free loopback port, runs ``phplc run`` (the real
-CLI) against it with config/emulator.toml for the paper's experiment-1 setpoints (7, a step to 10 at 300 s and back
-to 7 at 600 s, 900 s of plant time), then prints a summary of the recorded log.
+Starts ``plant-emulator serve --lockstep`` as its own process on a free loopback port (the plant at its operating
+point), runs ``phplc run`` (the real CLI) against it with config/emulator.toml for the paper's experiment-1
+setpoints (7, a step to 10 at 300 s and back to 7 at 600 s, 900 s of plant time), then prints a summary of the log.
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from plant_emulator.process import EmulatorProcess
 
 from .logread import iter_messages
 
@@ -27,31 +29,18 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     work = Path(tempfile.mkdtemp(prefix="phplc-demo-"))
-    port_file = work / "port"
-    emulator = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "plant_emulator.cli",
-            "--log-level",
-            "warning",
-            "serve",
-            "--lockstep",
-            "--port",
-            "0",
-            "--port-file",
-            str(port_file),
-        ],
-        cwd=ROOT,
+    # The plant at its operating point (pH 7, 0.25 L/min acid, 0.5 L/min base), as the paper's experiment 1 starts.
+    emulator = EmulatorProcess(
+        "--lockstep",
+        "--set",
+        "tank.initial_ph=7.0",
+        "--set",
+        "acid_line.initial_valve_pct=25.0",
+        "--set",
+        "base_line.initial_valve_pct=50.0",
     )
     try:
-        deadline = time.monotonic() + 30
-        while not (port_file.exists() and port_file.read_text().strip()):
-            if emulator.poll() is not None or time.monotonic() > deadline:
-                print("demo: the emulator did not start", file=sys.stderr)
-                return 1
-            time.sleep(0.05)
-        port = int(port_file.read_text())
+        port = emulator.port
         text = (ROOT / "config" / "emulator.toml").read_text().replace("port = 5020", f"port = {port}")
         text = text.replace(
             "[setpoint]\nvalue = 7.0\n",
@@ -99,8 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  final pH {ph[-1]:.2f}; replay with: .venv/bin/phplc replay {new[-1]} --summary")
         return 0
     finally:
-        emulator.terminate()
-        emulator.wait(timeout=20)
+        emulator.close()
 
 
 if __name__ == "__main__":

@@ -13,9 +13,7 @@ import argparse
 import itertools
 import json
 import math
-import subprocess
 import sys
-import tempfile
 import time
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -24,6 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from plant_emulator.process import EmulatorProcess
 
 from .config import Config, ConfigError, load_config, parse_config
 from .logread import iter_messages
@@ -95,39 +95,6 @@ def _merge(into: dict[str, Any], patch: Mapping[str, Any]) -> dict[str, Any]:
 
 
 # -- running ----------------------------------------------------------------------------------------------------------
-class Emulator:
-    """``plant-emulator serve --lockstep`` as a child process on a free loopback port."""
-
-    def __init__(self, *, seed: int, overrides: Mapping[str, Any], scenario: Path | None, workdir: Path) -> None:
-        port_file = workdir / f"emulator-{time.monotonic_ns()}.port"
-        cmd = [sys.executable, "-m", "plant_emulator.cli", "--log-level", "warning", "serve", "--lockstep"]
-        cmd += ["--port", "0", "--port-file", str(port_file), "--seed", str(seed)]
-        for key, value in overrides.items():
-            cmd += ["--set", f"{key}={json.dumps(value)}"]
-        if scenario is not None:
-            cmd += ["--scenario", str(scenario)]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE)
-        deadline = time.monotonic() + 30
-        while not (port_file.exists() and port_file.read_text().strip()):
-            if self.proc.poll() is not None:
-                err = self.proc.stderr.read().decode() if self.proc.stderr else ""
-                raise RuntimeError(f"the emulator exited: {err.strip()}")
-            if time.monotonic() > deadline:
-                self.close()
-                raise RuntimeError("the emulator did not start within 30 s")
-            time.sleep(0.02)
-        self.port = int(port_file.read_text())
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-
-
 def variant_config(base: Config, scenario: Scenario, variant: Variant, port: int, log_dir: Path) -> Config:
     data = base.model_dump(mode="json")
     _merge(data, scenario.controller)
@@ -153,20 +120,21 @@ def run_variant(
     base: Config, scenario: Scenario, scenario_path: Path, variant: Variant, out: Path, duration_s: float, seed: int
 ) -> VariantRun:
     disturbances = (scenario_path.parent / scenario.disturbances).resolve() if scenario.disturbances else None
-    with tempfile.TemporaryDirectory() as work:
-        emu = Emulator(seed=seed, overrides=scenario.plant, scenario=disturbances, workdir=Path(work))
+    args = ["--lockstep", "--seed", str(seed)]
+    for key, value in scenario.plant.items():
+        args += ["--set", f"{key}={json.dumps(value)}"]
+    if disturbances is not None:
+        args += ["--scenario", str(disturbances)]
+    with EmulatorProcess(*args) as emu:
+        cfg = variant_config(base, scenario, variant, emu.port, out)
+        svc = Service(cfg, config_text=json.dumps({"scenario": scenario.model_dump(), "variant": variant.name}))
+        t0 = time.monotonic()
+        svc.start()
         try:
-            cfg = variant_config(base, scenario, variant, emu.port, out)
-            svc = Service(cfg, config_text=json.dumps({"scenario": scenario.model_dump(), "variant": variant.name}))
-            t0 = time.monotonic()
-            svc.start()
-            try:
-                svc.run(duration_s)
-            finally:
-                result = svc.stop()
-            wall = time.monotonic() - t0
+            svc.run(duration_s)
         finally:
-            emu.close()
+            result = svc.stop()
+        wall = time.monotonic() - t0
     log = result.files[-1]
     target = out / f"{scenario.name}-{variant.name}.mcap"
     log.replace(target)

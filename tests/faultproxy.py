@@ -162,7 +162,7 @@ class _Connection:
             p._count("corrupted")
         elif fault is Fault.REWRITE and request is not None and request.function_code == p.rewrite_function:
             offset = p.rewrite_address - request.address
-            if 0 <= offset and offset + 2 <= request.count and len(frame) >= 9 + 2 * request.count:
+            if offset >= 0 and offset + 2 <= request.count and len(frame) >= 9 + 2 * request.count:
                 at = 9 + 2 * offset  # MBAP (7) + function code + byte count, then 2 bytes per register
                 frame = frame[:at] + struct.pack(">f", p.rewrite_value) + frame[at + 4 :]
                 p._count("rewritten")

@@ -17,6 +17,7 @@ import pytest
 from phplc.logread import is_finished, iter_messages
 from phplc.scan import ConfigMismatch
 from phplc.service import Service
+from plant_emulator.process import EmulatorProcess
 
 from .conftest import ROOT, EmulatorFactory, controller_config
 
@@ -125,31 +126,6 @@ def test_failsafe_on_emulator_loss_and_bumpless_return(make_emulator: EmulatorFa
     assert "mode_change" in events and "alarm_raised" in events and "comm_error" in events
 
 
-def start_emulator_process(tmp_path: Path) -> tuple[subprocess.Popen[bytes], int]:
-    port_file = tmp_path / "emulator.port"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "plant_emulator.cli",
-            "serve",
-            "--lockstep",
-            "--port",
-            "0",
-            "--port-file",
-            str(port_file),
-        ],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 30
-    while not (port_file.exists() and port_file.read_text().strip()):
-        assert proc.poll() is None and time.monotonic() < deadline, "emulator did not start"
-        time.sleep(0.05)
-    return proc, int(port_file.read_text())
-
-
 def write_config(tmp_path: Path, port: int, **changes: Any) -> Path:
     """The shipped config with the port (and any top-level scalar edits) changed, as a TOML file."""
     text = (ROOT / "config" / "emulator.toml").read_text()
@@ -162,7 +138,8 @@ def write_config(tmp_path: Path, port: int, **changes: Any) -> Path:
 
 
 def test_cli_run_lockstep_duration(tmp_path: Path) -> None:
-    emulator, port = start_emulator_process(tmp_path)
+    emulator = EmulatorProcess("--lockstep")
+    port = emulator.port
     try:
         config = write_config(tmp_path, port)
         out = subprocess.run(
@@ -190,12 +167,12 @@ def test_cli_run_lockstep_duration(tmp_path: Path) -> None:
         scans = [m.data for m in iter_messages(files[0], topics=["/scan"])]
         assert len(scans) == 300 and scans[-1]["t"] == pytest.approx(29.9)
     finally:
-        emulator.terminate()
-        emulator.wait(timeout=20)
+        emulator.close()
 
 
 def test_cli_sigterm_writes_safe_outputs_and_finishes_the_log(tmp_path: Path) -> None:
-    emulator, port = start_emulator_process(tmp_path)
+    emulator = EmulatorProcess("--lockstep")
+    port = emulator.port
     try:
         config = write_config(tmp_path, port, **{'clock = "lockstep"': 'clock = "realtime"'})
         proc = subprocess.Popen(
@@ -230,8 +207,7 @@ def test_cli_sigterm_writes_safe_outputs_and_finishes_the_log(tmp_path: Path) ->
         assert regmap.by_name["acid_valve_cmd"].decode(regs[0:2]) == 0.0
         assert regmap.by_name["base_valve_cmd"].decode(regs[2:4]) == 0.0
     finally:
-        emulator.terminate()
-        emulator.wait(timeout=20)
+        emulator.close()
 
 
 def test_check_threads_do_not_leak(make_emulator: EmulatorFactory, tmp_path: Path) -> None:

@@ -30,7 +30,6 @@ from phplc.scan import ScanEngine
 from phplc.service import RunSummary, Service
 from plant_emulator.faults import SensorFault
 from plant_emulator.registers import RegisterMap
-from plant_emulator.server import ThreadedEmulator
 
 from .conftest import EMULATOR_TOML, ROOT, EmulatorFactory, controller_config
 from .faultproxy import FaultProxy
@@ -50,7 +49,12 @@ def rig_config(
 ) -> Config:
     """The shipped emulator config on ``port`` with a short timeout and fast reconnects (bad scans cost little)."""
     base = load_config(EMULATOR_TOML).model_dump(mode="json")
-    device = base["devices"][0] | {"port": port, "timeout_s": timeout_s, "reconnect_min_s": 0.05, "reconnect_max_s": 0.5}
+    device = base["devices"][0] | {
+        "port": port,
+        "timeout_s": timeout_s,
+        "reconnect_min_s": 0.05,
+        "reconnect_max_s": 0.5,
+    }
     tags = [t | {"stale_scans": (stale_scans or {}).get(t["name"], t["stale_scans"])} for t in base["tags"]]
     safety = {"comm_loss_scans": COMM_LOSS_SCANS, "recover_scans": RECOVER_SCANS} | changes.pop("safety", {})
     return controller_config(port, tmp_path, devices=[device], tags=tags, safety=safety, **changes)
@@ -151,6 +155,7 @@ class EmulatorProcess:
     def start(self) -> int:
         self._n += 1
         port_file = self.tmp_path / f"emulator-{self._n}.port"
+        port_file.unlink(missing_ok=True)
         cmd = [sys.executable, "-m", "plant_emulator.cli", "--log-level", "warning", "serve"]
         cmd += ["--port", str(self.port), "--port-file", str(port_file), "--seed", str(self.seed)]
         cmd += ["--lockstep"] if self.lockstep else []
@@ -265,7 +270,9 @@ def test_emulator_process_killed_and_restarted_5s_later_in_real_time(
     logged = [m.data for m in iter_messages(summary.files[0], topics=["/scan"])]
     assert [m["scan"] for m in logged] == list(range(len(records)))
     assert all(m["x"]["comm_ok"] is False for m in logged[first_bad:first_good])
-    kinds = [(m.data["kind"], m.data.get("mode"), m.data.get("alarm")) for m in iter_messages(summary.files[0], "/events")]
+    kinds = [
+        (m.data["kind"], m.data.get("mode"), m.data.get("alarm")) for m in iter_messages(summary.files[0], "/events")
+    ]
     assert ("mode_change", "failsafe", None) in kinds and ("mode_change", "auto", None) in kinds
     assert ("alarm_raised", None, "failsafe") in kinds and ("alarm_cleared", None, "failsafe") in kinds
     assert ("comm_error", None, None) in kinds and ("comm_restored", None, None) in kinds
@@ -286,7 +293,9 @@ LINK_FAULTS = [
     LinkFault("half_open", lambda p: p.half_open(), frozenset({"timeout", "comm_error"}), "timeout"),
     LinkFault("exception_responses", lambda p: p.exception(4), frozenset({"exception"}), "exception", True),
     # Random PDU bytes: undecodable (comm error), or by chance an exception response (function code >= 0x80).
-    LinkFault("garbled_responses", lambda p: p.corrupt("garbage"), frozenset({"comm_error", "exception"}), "comm_error"),
+    LinkFault(
+        "garbled_responses", lambda p: p.corrupt("garbage"), frozenset({"comm_error", "exception"}), "comm_error"
+    ),
     LinkFault("foreign_transaction_ids", lambda p: p.corrupt("tid"), frozenset({"timeout", "comm_error"}), "timeout"),
     LinkFault("truncated_responses", lambda p: p.corrupt("truncate"), frozenset({"timeout", "comm_error"}), "timeout"),
     LinkFault(
@@ -370,4 +379,3 @@ def test_proxy_threads_are_bounded_and_stop(make_emulator: EmulatorFactory) -> N
     assert proxy.threads_alive == 0
     time.sleep(0.1)
     assert threading.active_count() <= before
-

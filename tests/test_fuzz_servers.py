@@ -33,7 +33,9 @@ def mbap(tid: int, pdu: bytes, unit: int = 1, protocol: int = 0, length: int | N
     return struct.pack(">HHHB", tid, protocol, len(pdu) + 1 if length is None else length, unit) + pdu
 
 
-def fuzz_frames(rng: np.random.Generator, n: int, protected: frozenset[int] = frozenset()) -> Iterator[tuple[bytes, bool]]:
+def fuzz_frames(
+    rng: np.random.Generator, n: int, protected: frozenset[int] = frozenset()
+) -> Iterator[tuple[bytes, bool]]:
     """Seeded frames, from garbage to well-formed requests with random addresses and values, each with whether it
     is a complete request with a valid header (which a server may answer; the others poison the connection).
 
@@ -264,4 +266,3 @@ def test_operator_interface_survives_10k_fuzzed_frames_and_the_valves_stay_bound
             assert isinstance(v, float) and 0.0 <= v <= 100.0
         assert rec["mode"] in ("auto", "manual", "failsafe")
     assert {"auto", "manual"} <= {rec["mode"] for rec in records}
-

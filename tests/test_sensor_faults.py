@@ -66,7 +66,9 @@ def assert_failsafe_then_recovery(rig: Rig, first_bad: int, role: str, quality: 
     assert modes[: COMM_LOSS_SCANS - 1] == ["auto"] * (COMM_LOSS_SCANS - 1) and modes[COMM_LOSS_SCANS - 1] == "failsafe"
     assert all(alarm in r["alarms"] for r in bad)
     for r in bad[COMM_LOSS_SCANS - 1 :]:
-        assert r["mode"] == "failsafe" and (r["acid_valve"], r["base_valve"]) == (0.0, 0.0) and "failsafe" in r["alarms"]
+        assert (
+            r["mode"] == "failsafe" and (r["acid_valve"], r["base_valve"]) == (0.0, 0.0) and "failsafe" in r["alarms"]
+        )
         assert r["x"]["comm_ok"]  # the link is fine: only the value is bad
 
 
@@ -233,7 +235,9 @@ def test_stuck_valve_is_alarmed_from_command_feedback_discrepancy(
 @functools.cache
 def pristine_program(kind: str, feedforward: bool) -> Controller:
     """Built once per variant (building the fuzzy lookup table takes ~0.5 s); each example runs a deep copy."""
-    cfg = controller_config(5020, Path("/nonexistent"), strategy={"kind": kind, "feedforward": {"enabled": feedforward}})
+    cfg = controller_config(
+        5020, Path("/nonexistent"), strategy={"kind": kind, "feedforward": {"enabled": feedforward}}
+    )
     return Controller(cfg)
 
 
@@ -281,7 +285,11 @@ def test_program_outputs_are_finite_valves_within_0_100_whatever_the_inputs(
             assert math.isfinite(v) and 0.0 <= v <= 100.0, (k, x, y.safety)
         assert y.safety.mode in (Mode.AUTO, Mode.MANUAL, Mode.FAILSAFE)
         ph, acid_flow, base_flow = values[:3]
-        healthy = comm_ok and math.isfinite(ph) and (kind == "fuzzy" or (math.isfinite(acid_flow) and math.isfinite(base_flow)))
+        healthy = (
+            comm_ok
+            and math.isfinite(ph)
+            and (kind == "fuzzy" or (math.isfinite(acid_flow) and math.isfinite(base_flow)))
+        )
         unhealthy_run = 0 if healthy else unhealthy_run + 1
         if unhealthy_run >= cfg.safety.comm_loss_scans:
             assert y.safety.mode is Mode.FAILSAFE and (y.acid_valve, y.base_valve) == safe

@@ -30,6 +30,7 @@ from .test_fault_tolerance import EmulatorProcess
 SOAK_S = float(os.environ.get("PHPLC_SOAK_S", "600"))
 PERIOD_S = 0.1
 SEED = 41
+PCT = float(os.environ.get("PCT", "15"))
 PAGE = resource.getpagesize()
 # The operating point the experiments start from: pH 7, acid 0.25 L/min, base 0.5 L/min.
 OPERATING_POINT = {"tank.initial_ph": 7.0, "acid_line.initial_valve_pct": 25.0, "base_line.initial_valve_pct": 50.0}
@@ -47,7 +48,7 @@ def feed_disturbances(rng: np.random.Generator, duration_s: float) -> str:
     t = 0.0
     while (t := t + float(rng.uniform(120.0, 300.0))) < duration_s:
         line = "acid" if rng.random() < 0.5 else "base"
-        percent = float(rng.uniform(-15.0, 15.0))
+        percent = float(rng.uniform(-PCT, PCT))
         lines += ["", "[[event]]", f"at_s = {t:.1f}", 'action = "feed_step_percent"', f'line = "{line}"']
         lines.append(f"percent = {percent:.2f}")
     return "\n".join(lines) + "\n"
@@ -148,4 +149,3 @@ def test_soak_lockstep_noise_and_disturbances_at_setpoint_7(tmp_path: Path, reco
     assert growth_mb < 20.0, figures
     assert stats.modes["failsafe"] == 0, figures
     assert fraction >= 0.8 and abs(mean - 7.0) < 0.5, figures
-

@@ -1,0 +1,61 @@
+"""``plant-emulator serve`` as a child process on a loopback port the OS picks: for the demo, experiments,
+benchmarks and tests, which all need the emulator as users run it (its own process, its own interpreter)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from types import TracebackType
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class EmulatorProcess:
+    """Starts ``python -m plant_emulator.cli serve --port 0 --port-file F [args]`` and waits until it listens.
+
+    ``args`` are further ``serve`` options (``--lockstep``, ``--seed``, ``--set``, ``--scenario`` …); ``port``
+    forces a port (e.g. to restart on the same one). ``close`` stops it with SIGTERM (SIGKILL after ``grace_s``).
+    """
+
+    def __init__(self, *args: str, port: int = 0, timeout_s: float = 30.0, log_level: str = "warning") -> None:
+        self._dir = tempfile.TemporaryDirectory(prefix="plant-emulator-")
+        port_file = Path(self._dir.name) / "port"
+        cmd = [sys.executable, "-m", "plant_emulator.cli", "--log-level", log_level, "serve"]
+        cmd += ["--port", str(port), "--port-file", str(port_file), *args]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + timeout_s
+        while not (port_file.exists() and port_file.read_text().strip()):
+            if self.proc.poll() is not None:
+                err = self.proc.stderr.read().decode(errors="replace") if self.proc.stderr else ""
+                self._dir.cleanup()
+                raise RuntimeError(f"plant-emulator exited with {self.proc.returncode}: {err.strip()[-2000:]}")
+            if time.monotonic() > deadline:
+                self.close()
+                raise TimeoutError(f"plant-emulator did not listen within {timeout_s} s")
+            time.sleep(0.02)
+        self.port = int(port_file.read_text())
+
+    def close(self, grace_s: float = 20.0) -> int:
+        """Stop the emulator; returns its exit status."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self.proc.stderr is not None:
+            self.proc.stderr.close()
+        self._dir.cleanup()
+        return int(self.proc.returncode)
+
+    def __enter__(self) -> EmulatorProcess:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
