@@ -18,7 +18,7 @@ from .safety import OperatorRequest, Safety, SafetyInputs, SafetyOutput
 NAN = math.nan
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class ControllerInputs:
     t: float  # scan time, s since start (plant time in lockstep)
     dt: float  # scan period, s
@@ -34,7 +34,7 @@ class ControllerInputs:
     operator: OperatorRequest | None = None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class ControllerOutputs:
     setpoint: SetpointOutput
     strategy: StrategyOutput

@@ -22,7 +22,7 @@ class Mode(StrEnum):
     FAILSAFE = "failsafe"
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class SafetyInputs:
     comm_ok: bool  # every device answered this scan
     ph: float  # NaN when bad
@@ -33,7 +33,7 @@ class SafetyInputs:
     uses_flows: bool = True  # the `fuzzy` strategy needs no flow measurement
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class OperatorRequest:
     """What an operator asked for this scan (from the operator interface); all optional."""
 
@@ -42,7 +42,7 @@ class OperatorRequest:
     manual_base_valve: float | None = None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class SafetyOutput:
     mode: Mode
     acid_valve: float
@@ -62,7 +62,7 @@ def _valve(x: float, fallback: float) -> float:
 
 
 class Safety:
-    __slots__ = ("_active", "_bad", "_disc", "_good", "_last_cmd", "_manual", "_mode", "_resume", "cfg")
+    __slots__ = ("_active", "_bad", "_disc", "_good", "_last_cmd", "_manual", "_mode", "_resume", "_sorted", "cfg")
 
     def __init__(self, cfg: SafetyConfig, initial: tuple[float, float] = (0.0, 0.0)) -> None:
         self.cfg = cfg
@@ -71,6 +71,7 @@ class Safety:
         self._bad = 0
         self._good = 0
         self._active: set[str] = set()
+        self._sorted: tuple[str, ...] = ()
         # Clamped like every output: the initial values come from PID limits, which need not be 0–100 %.
         initial = (_valve(initial[0], 0.0), _valve(initial[1], 0.0))
         self._manual = initial
@@ -161,16 +162,20 @@ class Safety:
             if self._disc[i] >= cfg.valve_discrepancy_s * (1.0 - 1e-9):
                 alarms.add(name)
 
-        raised = tuple(sorted(alarms - self._active))
-        cleared = tuple(sorted(self._active - alarms))
-        self._active = alarms
+        if alarms == self._active:  # the usual scan: nothing changed, reuse the sorted tuple
+            raised = cleared = ()
+        else:
+            raised = tuple(sorted(alarms - self._active))
+            cleared = tuple(sorted(self._active - alarms))
+            self._active = alarms
+            self._sorted = tuple(sorted(alarms))
         self._last_cmd = out
         return SafetyOutput(
             mode=self._mode,
             acid_valve=out[0],
             base_valve=out[1],
             overridden=overridden,
-            alarms=tuple(sorted(alarms)),
+            alarms=self._sorted,
             raised=raised,
             cleared=cleared,
             bad_scans=self._bad,

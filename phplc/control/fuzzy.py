@@ -402,7 +402,7 @@ class FuzzyTable:
         raise ValueError(f"fuzzy input must be finite, got {e!r}")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class FuzzyOutput:
     """What one scan of :class:`FuzzyBlock` produces: the crisp demand (see the module's sign convention)."""
 

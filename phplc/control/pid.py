@@ -104,7 +104,7 @@ class PidState:
     pending_init: bool = False
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class PidOutput:
     """One scan's result: the output sent on and its P, I, D components (for plotting and the record).
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from ..config import SetpointConfig
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class SetpointOutput:
     target: float  # what the program (schedule, square wave or operator) asks for, after clamping
     value: float  # what the loop uses this scan: the target approached at the rate limit

@@ -29,7 +29,7 @@ NAN = math.nan
 MIN_EXCESS_PER_SHARE = 1e-9
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class ProcessInputs:
     """Engineering values of the strategy's inputs; NaN marks a value with bad quality."""
 
@@ -40,7 +40,7 @@ class ProcessInputs:
     base_conductivity: float = NAN
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
 class StrategyOutput:
     acid_valve: float
     base_valve: float
