@@ -162,9 +162,9 @@ class Safety:
             if self._disc[i] >= cfg.valve_discrepancy_s * (1.0 - 1e-9):
                 alarms.add(name)
 
-        if alarms == self._active:  # the usual scan: nothing changed, reuse the sorted tuple
-            raised = cleared = ()
-        else:
+        raised: tuple[str, ...] = ()
+        cleared: tuple[str, ...] = ()
+        if alarms != self._active:  # the usual scan changes nothing: the sorted tuple is reused
             raised = tuple(sorted(alarms - self._active))
             cleared = tuple(sorted(self._active - alarms))
             self._active = alarms
