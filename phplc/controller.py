@@ -16,6 +16,14 @@ from .control.strategy import ProcessInputs, Strategy, StrategyOutput
 from .safety import OperatorRequest, Safety, SafetyInputs, SafetyOutput
 
 NAN = math.nan
+#: No instrument reads beyond this in any unit. A larger finite value comes from a garbled register or a wrong
+#: scale on a tag without valid limits; it is treated like bad quality (NaN: held, alarmed, FAILSAFE after
+#: ``comm_loss_scans``) instead of overflowing a block's arithmetic (the PIDs refuse non-finite intermediates).
+IMPLAUSIBLE = 1e12
+
+
+def _usable(v: float) -> float:
+    return v if -IMPLAUSIBLE < v < IMPLAUSIBLE else NAN
 
 
 @dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
@@ -61,8 +69,9 @@ class Controller:
         if x.setpoint_override is not None:
             self.setpoint.set_override(x.setpoint_override, x.t)
         sp = self.setpoint.step(x.t, x.dt)
+        ph, acid_flow, base_flow = _usable(x.ph), _usable(x.acid_flow), _usable(x.base_flow)
         st = self.strategy.step(
-            ProcessInputs(x.ph, x.acid_flow, x.base_flow, x.acid_conductivity, x.base_conductivity),
+            ProcessInputs(ph, acid_flow, base_flow, _usable(x.acid_conductivity), _usable(x.base_conductivity)),
             sp.value,
             x.dt,
             self._override_prev,
@@ -70,11 +79,11 @@ class Controller:
         sf = self.safety.step(
             SafetyInputs(
                 comm_ok=x.comm_ok,
-                ph=x.ph,
-                acid_flow_ok=math.isfinite(x.acid_flow),
-                base_flow_ok=math.isfinite(x.base_flow),
-                acid_valve_position=x.acid_valve_position,
-                base_valve_position=x.base_valve_position,
+                ph=ph,
+                acid_flow_ok=not math.isnan(acid_flow),
+                base_flow_ok=not math.isnan(base_flow),
+                acid_valve_position=_usable(x.acid_valve_position),
+                base_valve_position=_usable(x.base_valve_position),
                 uses_flows=self.strategy.kind != "fuzzy",
             ),
             (st.acid_valve, st.base_valve),

@@ -49,7 +49,7 @@ def events(stdout: str) -> list[dict[str, Any]]:
 
 def device_values(port: int, *names: str) -> dict[str, float]:
     client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
-    assert client.connect()
+    assert client.connect()  # type: ignore[no-untyped-call]
     try:
         values = {}
         for name in names:
@@ -60,20 +60,20 @@ def device_values(port: int, *names: str) -> dict[str, float]:
             values[name] = spec.decode(rr.registers)
         return values
     finally:
-        client.close()
+        client.close()  # type: ignore[no-untyped-call]
 
 
 @pytest.fixture
-def realtime_emulator(tmp_path: Path) -> Iterator[EmulatorProcess]:
-    emu = EmulatorProcess(tmp_path, lockstep=False)
+def realtime_emulator() -> Iterator[EmulatorProcess]:
+    emu = EmulatorProcess("--seed", "7")
     emu.start()
     yield emu
     emu.stop()
 
 
 @pytest.fixture
-def lockstep_emulator(tmp_path: Path) -> Iterator[EmulatorProcess]:
-    emu = EmulatorProcess(tmp_path, lockstep=True)
+def lockstep_emulator() -> Iterator[EmulatorProcess]:
+    emu = EmulatorProcess("--lockstep", "--seed", "7")
     emu.start()
     yield emu
     emu.stop()

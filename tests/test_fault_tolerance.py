@@ -11,8 +11,6 @@ test files.
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -29,9 +27,10 @@ from phplc.logread import is_finished, iter_messages
 from phplc.scan import ScanEngine
 from phplc.service import RunSummary, Service
 from plant_emulator.faults import SensorFault
+from plant_emulator.process import EmulatorProcess as Launcher
 from plant_emulator.registers import RegisterMap
 
-from .conftest import EMULATOR_TOML, ROOT, EmulatorFactory, controller_config
+from .conftest import EMULATOR_TOML, EmulatorFactory, controller_config
 from .faultproxy import FaultProxy
 
 COMM_LOSS_SCANS = 5
@@ -118,7 +117,7 @@ class FaultRegisters:
 
     def __init__(self, port: int) -> None:
         self.client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
-        assert self.client.connect()
+        assert self.client.connect()  # type: ignore[no-untyped-call]
 
     def write(self, **values: float) -> None:
         specs = sorted((REGMAP.by_name[k] for k in values), key=lambda s: s.address)
@@ -136,57 +135,37 @@ class FaultRegisters:
         self.write(clear_faults=1.0)
 
     def close(self) -> None:
-        self.client.close()
+        self.client.close()  # type: ignore[no-untyped-call]
 
 
 # -- the emulator as a process, killed with SIGKILL and restarted -------------------------------------------------
 class EmulatorProcess:
-    """``plant-emulator serve`` as a child process; ``kill`` is SIGKILL, ``restart`` binds the same port again."""
+    """The shared launcher (``plant_emulator.process``), plus SIGKILL and a restart on the same port."""
 
-    def __init__(self, tmp_path: Path, *, lockstep: bool = False, seed: int = 7) -> None:
-        self.tmp_path = tmp_path
-        self.lockstep = lockstep
-        self.seed = seed
+    def __init__(self, *args: str) -> None:
+        self.args = args
         self.port = 0
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.extra_args: list[str] = []  # more ``serve`` options (scenario, plant overrides)
-        self._n = 0
+        self.launcher: Launcher | None = None
 
     def start(self) -> int:
-        self._n += 1
-        port_file = self.tmp_path / f"emulator-{self._n}.port"
-        port_file.unlink(missing_ok=True)
-        cmd = [sys.executable, "-m", "plant_emulator.cli", "--log-level", "warning", "serve"]
-        cmd += ["--port", str(self.port), "--port-file", str(port_file), "--seed", str(self.seed)]
-        cmd += ["--lockstep"] if self.lockstep else []
-        cmd += self.extra_args
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 30
-        while not (port_file.exists() and port_file.read_text().strip()):
-            assert self.proc.poll() is None, "the emulator exited"
-            assert time.monotonic() < deadline, "the emulator did not start"
-            time.sleep(0.02)
-        self.port = int(port_file.read_text())
+        self.launcher = Launcher(*self.args, port=self.port)
+        self.port = self.launcher.port
         return self.port
 
     def kill(self) -> None:
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=10)
+        assert self.launcher is not None
+        self.launcher.proc.send_signal(signal.SIGKILL)
+        self.launcher.proc.wait(timeout=10)
+        self.launcher.close()
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        if self.launcher is not None:
+            self.launcher.close()
 
 
 @pytest.fixture
-def emulator_process(tmp_path: Path) -> Iterator[EmulatorProcess]:
-    emu = EmulatorProcess(tmp_path)
+def emulator_process() -> Iterator[EmulatorProcess]:
+    emu = EmulatorProcess("--seed", "7")
     yield emu
     emu.stop()
 
@@ -288,6 +267,12 @@ class LinkFault:
     link_stays_up: bool = False  # an exception response is an answer: no reconnect needed
 
 
+def reset_and_refuse(proxy: FaultProxy) -> None:
+    """Every connection reset, and new ones closed at once: a device that accepts TCP with nothing behind it."""
+    proxy.refuse(True)
+    proxy.drop()
+
+
 LINK_FAULTS = [
     LinkFault("delay_past_timeout", lambda p: p.delay(1.0), frozenset({"timeout", "comm_error"}), "timeout"),
     LinkFault("half_open", lambda p: p.half_open(), frozenset({"timeout", "comm_error"}), "timeout"),
@@ -298,12 +283,7 @@ LINK_FAULTS = [
     ),
     LinkFault("foreign_transaction_ids", lambda p: p.corrupt("tid"), frozenset({"timeout", "comm_error"}), "timeout"),
     LinkFault("truncated_responses", lambda p: p.corrupt("truncate"), frozenset({"timeout", "comm_error"}), "timeout"),
-    LinkFault(
-        "connections_reset_and_refused",
-        lambda p: (p.refuse(True), p.drop()),
-        frozenset({"comm_error"}),
-        "comm_error",
-    ),
+    LinkFault("connections_reset_and_refused", reset_and_refuse, frozenset({"comm_error"}), "comm_error"),
 ]
 
 
@@ -353,6 +333,71 @@ def test_link_fault_failsafe_quality_reconnect_and_bumpless_return(
     assert proxy.threads_alive == 0
 
 
+def test_half_open_link_in_real_time_overruns_are_counted_not_run_back_to_back(
+    make_emulator: EmulatorFactory, tmp_path: Path
+) -> None:
+    """Real time, shipped timeout (0.5 s, five periods): scans that wait for a dead link overrun; the missed periods
+    are counted and skipped, FAILSAFE still comes on the comm_loss_scans-th bad scan, and the clock's accounting
+    (scan time = (scan + missed) periods) holds throughout."""
+    period = 0.1
+    emu = make_emulator(lockstep=False, seed=12)
+    with FaultProxy(emu.port) as proxy:
+        cfg = controller_config(
+            proxy.port,
+            tmp_path,
+            scan={"clock": "realtime", "period_s": period},
+            safety={"comm_loss_scans": COMM_LOSS_SCANS, "recover_scans": RECOVER_SCANS},
+        )
+        timeout = cfg.devices[0].timeout_s
+        svc = Service(cfg)
+        engine = svc.start()
+        records: list[dict[str, Any]] = []
+        wall: list[float] = []
+
+        def on_scan(rec: dict[str, Any]) -> None:
+            wall.append(time.monotonic())
+            records.append(rec)
+
+        engine.on_scan = on_scan
+        worker = threading.Thread(target=svc.run, name="scan", daemon=True)
+        worker.start()
+        try:
+            deadline = time.monotonic() + 20
+            while len(records) < 20 or records[-1]["mode"] != "auto":
+                assert time.monotonic() < deadline, "no AUTO scans"
+                time.sleep(0.05)
+            proxy.half_open()
+            faulted_at = time.monotonic()
+            while records[-1]["mode"] != "failsafe":
+                assert time.monotonic() < faulted_at + 20, "no FAILSAFE"
+                time.sleep(0.05)
+            failsafe_after_s = time.monotonic() - faulted_at
+            time.sleep(1.0)
+            proxy.forward()
+            deadline = time.monotonic() + 20
+            while not (records[-1]["mode"] == "auto" and wall[-1] > faulted_at + failsafe_after_s + 1.0):
+                assert time.monotonic() < deadline, f"no return to AUTO; last {summary_of(records[-1])}"
+                time.sleep(0.05)
+        finally:
+            svc.stop_event.set()
+            worker.join(10)
+            svc.stop()
+    first_bad = next(i for i, w in enumerate(wall) if w > faulted_at and not records[i]["x"]["comm_ok"])
+    tripped = next(i for i in range(first_bad, len(records)) if records[i]["mode"] == "failsafe")
+    assert tripped - first_bad == COMM_LOSS_SCANS - 1
+    assert all(not r["x"]["comm_ok"] for r in records[first_bad : tripped + 1])
+    # A scan that waited for the dead link took the timeout; the next one skipped the periods it missed.
+    waited = [i for i in range(first_bad, tripped + 1) if records[i]["exec_ms"] >= 0.9 * timeout * 1000]
+    assert waited and all(records[i + 1]["missed"] >= int(0.9 * timeout / period) - 1 for i in waited)
+    assert failsafe_after_s < COMM_LOSS_SCANS * (timeout + period) + 1.0
+    missed = 0
+    for k, r in enumerate(records):
+        missed += r["missed"]
+        assert r["scan"] == k and round(r["t"] / period) == k + missed
+    assert abs((wall[-1] - wall[0]) - (records[-1]["t"] - records[0]["t"])) < 0.25
+    assert records[-1]["overruns"] >= len(waited)
+
+
 def _answers(client: ModbusTcpClient) -> bool:
     try:
         return not client.read_input_registers(0, count=2, device_id=1).isError()
@@ -369,12 +414,12 @@ def test_proxy_threads_are_bounded_and_stop(make_emulator: EmulatorFactory) -> N
     clients = [ModbusTcpClient("127.0.0.1", port=proxy.port, timeout=1, retries=0) for _ in range(5)]
     try:
         for c in clients:
-            c.connect()
+            c.connect()  # type: ignore[no-untyped-call]
         answered = sum(_answers(c) for c in clients)
         assert answered == 3 and proxy.stats.refused == 2
     finally:
         for c in clients:
-            c.close()
+            c.close()  # type: ignore[no-untyped-call]
         proxy.close()
     assert proxy.threads_alive == 0
     time.sleep(0.1)

@@ -175,7 +175,7 @@ def fuzz(
 
 def fresh_client(port: int) -> ModbusTcpClient:
     client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
-    assert client.connect(), "the server no longer accepts connections"
+    assert client.connect(), "the server no longer accepts connections"  # type: ignore[no-untyped-call]
     return client
 
 
@@ -205,7 +205,7 @@ def test_emulator_survives_10k_fuzzed_frames_and_answers_correctly(make_emulator
             assert not client.write_register(4, (counter + 1) % 65536, device_id=1).isError()
             assert emu.call(lambda: device.counters.steps) == steps + 1
         finally:
-            client.close()
+            client.close()  # type: ignore[no-untyped-call]
         checks[0] += 1
 
     fuzzer = fuzz(emu.port, seed=101, check=check, protected=frozenset({4, 5}))
@@ -252,7 +252,7 @@ def test_operator_interface_survives_10k_fuzzed_frames_and_the_valves_stay_bound
                 assert not rh.isError(), rh
                 assert rh.registers == operator.holding_image(rec)
             finally:
-                client.close()
+                client.close()  # type: ignore[no-untyped-call]
 
         fuzzer = fuzz(operator.port, seed=202, check=check, plausible=operator_write)
         assert fuzzer.answered > FRAMES // 3 and operator.counters.rejected > 1000

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from phplc.controller import Controller, ControllerInputs
+from phplc.controller import IMPLAUSIBLE, Controller, ControllerInputs
 from phplc.record import encode_json
 from phplc.safety import Mode, OperatorRequest
 from phplc.scan import output_fields
@@ -263,7 +263,7 @@ SCAN = st.tuples(
 )
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(
     kind=st.sampled_from(["hybrid", "fuzzy", "pid"]),
     feedforward=st.booleans(),
@@ -279,20 +279,32 @@ def test_program_outputs_are_finite_valves_within_0_100_whatever_the_inputs(
     safe = (cfg.safety.safe_acid_valve, cfg.safety.safe_base_valve)
     unhealthy_run = 0
     for k, (values, comm_ok, sp, op) in enumerate(scans):
-        x = ControllerInputs(k * dt, dt, *values, comm_ok=comm_ok, setpoint_override=sp, operator=op)
+        ph_in, acid_in, base_in, acid_k, base_k, acid_pos, base_pos = values
+        x = ControllerInputs(
+            k * dt,
+            dt,
+            ph_in,
+            acid_in,
+            base_in,
+            acid_k,
+            base_k,
+            acid_pos,
+            base_pos,
+            comm_ok,
+            setpoint_override=sp,
+            operator=op,
+        )
         y = program.step(x)
         for v in (y.acid_valve, y.base_valve):
             assert math.isfinite(v) and 0.0 <= v <= 100.0, (k, x, y.safety)
         assert y.safety.mode in (Mode.AUTO, Mode.MANUAL, Mode.FAILSAFE)
-        ph, acid_flow, base_flow = values[:3]
-        healthy = (
-            comm_ok
-            and math.isfinite(ph)
-            and (kind == "fuzzy" or (math.isfinite(acid_flow) and math.isfinite(base_flow)))
-        )
+        ph, acid_flow, base_flow = (abs(v) < IMPLAUSIBLE for v in values[:3])  # False for NaN, ±inf, garbage
+        healthy = comm_ok and ph and (kind == "fuzzy" or (acid_flow and base_flow))
         unhealthy_run = 0 if healthy else unhealthy_run + 1
         if unhealthy_run >= cfg.safety.comm_loss_scans:
             assert y.safety.mode is Mode.FAILSAFE and (y.acid_valve, y.base_valve) == safe
+        if not ph:
+            assert "bad_ph" in y.safety.alarms
         # What is recorded serialises (non-finite as null), and the program is deterministic: replay re-runs it.
         recorded = encode_json(output_fields(y))
         assert recorded == encode_json(output_fields(twin.step(x)))

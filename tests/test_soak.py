@@ -125,8 +125,8 @@ def test_soak_lockstep_noise_and_feed_steps_at_setpoint_7(tmp_path: Path, record
     events = feed_steps(np.random.default_rng(SEED), SOAK_S)
     scenario = tmp_path / "soak.toml"
     scenario.write_text(scenario_toml(events))
-    emu = EmulatorProcess(tmp_path, lockstep=True, seed=SEED)
-    emu.extra_args = ["--scenario", str(scenario), *(f"--set={k}={v}" for k, v in OPERATING_POINT.items())]
+    sets = [f"--set={k}={v}" for k, v in OPERATING_POINT.items()]
+    emu = EmulatorProcess("--lockstep", "--seed", str(SEED), "--scenario", str(scenario), *sets)
     port = emu.start()
     try:
         steps_before = device_values(port, "step_count")["step_count"]
