@@ -92,7 +92,8 @@ def realtime(period: float, duration: float, work: Path) -> dict[str, float]:
         elapsed = time.monotonic() - t0
         stats = engine.stats.summary()
         svc.stop()
-        expected = int(duration / period)
+        # Accounting: every period of the wall time the run took is either a scan or a counted missed period.
+        expected = round(elapsed / period)
         counted = stats["scans"] + stats["missed_periods"]
         return {
             "latency_p99_ms": stats["latency_p99_ms"],

@@ -11,14 +11,17 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import bench_chemistry  # noqa: E402
+import bench_control  # noqa: E402
 import bench_emulator  # noqa: E402
+import bench_fuzzy  # noqa: E402
 import bench_record  # noqa: E402
+import bench_scan  # noqa: E402
 
 
 def main() -> int:
     quick = "--quick" in sys.argv
     results: dict[str, float | str] = {"quick": str(quick), "python": platform.python_version()}
-    for module in (bench_chemistry, bench_record, bench_emulator):
+    for module in (bench_chemistry, bench_control, bench_fuzzy, bench_record, bench_emulator, bench_scan):
         results.update(module.run(quick))
     out = HERE / ("results-quick.json" if quick else "results.json")
     out.write_text(json.dumps(results, indent=2) + "\n")

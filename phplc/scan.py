@@ -397,7 +397,7 @@ class ScanEngine:
         )
         y = self.controller.step(x)
         outputs = {self.outputs[0]: y.acid_valve, self.outputs[1]: y.base_valve, **self.clock.step_outputs()}
-        failures = self.io.write(outputs)
+        failures = self.io.write(outputs, skip=read.lost)
         self.clock.after_write(not failures)
         exec_s = time.perf_counter() - t_start
         self.stats.add(tick.latency_s, exec_s, tick.missed)

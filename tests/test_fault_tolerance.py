@@ -390,6 +390,8 @@ def test_half_open_link_in_real_time_overruns_are_counted_not_run_back_to_back(
     waited = [i for i in range(first_bad, tripped + 1) if records[i]["exec_ms"] >= 0.9 * timeout * 1000]
     assert waited and all(records[i + 1]["missed"] >= int(0.9 * timeout / period) - 1 for i in waited)
     assert failsafe_after_s < COMM_LOSS_SCANS * (timeout + period) + 1.0
+    # One timeout per scan at most: a link lost in the read is not asked again for the write, even if it is back.
+    assert max(r["exec_ms"] for r in records) < 1.5 * timeout * 1000
     missed = 0
     for k, r in enumerate(records):
         missed += r["missed"]

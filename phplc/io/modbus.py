@@ -165,6 +165,10 @@ class ReadResult:
     values: dict[str, TagValue]
     comm_ok: bool  # every device answered every request
     failures: list[str] = field(default_factory=list)
+    # Devices whose link failed (timeout, closed, garbled; not an exception answer) during this read: the rest of
+    # the scan does not ask them again, even if the reconnect thread is quick, so a half-open device costs a scan
+    # one timeout, not one per request.
+    lost: frozenset[str] = frozenset()
 
 
 class TagIO:
@@ -195,24 +199,33 @@ class TagIO:
     def read_all(self) -> ReadResult:
         values: dict[str, TagValue] = {}
         failures: list[str] = []
+        lost: set[str] = set()
         for block in self.read_blocks:
             link = self.links[block.device]
-            regs = link.read(block.table, block.start, block.count)
+            regs = Quality.COMM_ERROR if block.device in lost else link.read(block.table, block.start, block.count)
             if isinstance(regs, Quality):
                 values.update(bad_block(block, regs))
                 failures.append(f"{block.device}/{block.table}/{block.start}+{block.count}: {regs.value}")
+                if regs is not Quality.EXCEPTION:
+                    lost.add(block.device)
             else:
                 values.update(decode_block(block, regs))
         self.stale.apply(values)
-        return ReadResult(values, not failures, failures)
+        return ReadResult(values, not failures, failures, frozenset(lost))
 
-    def write(self, outputs: Mapping[str, float]) -> list[str]:
-        """Write output values (engineering units); returns the failures (empty when all went through)."""
+    def write(self, outputs: Mapping[str, float], skip: Iterable[str] = ()) -> list[str]:
+        """Write output values (engineering units); returns the failures (empty when all went through).
+
+        ``skip``: devices not to ask (``ReadResult.lost`` of this scan's read); their blocks fail as COMM_ERROR.
+        """
         failures = []
+        lost = set(skip)
         for block, regs in write_blocks(self.tags, outputs):
-            q = self.links[block.device].write(block.start, regs)
+            q = Quality.COMM_ERROR if block.device in lost else self.links[block.device].write(block.start, regs)
             if q is not Quality.GOOD:
                 failures.append(f"{block.device}/{block.table}/{block.start}+{block.count}: {q.value}")
+                if q is not Quality.EXCEPTION:
+                    lost.add(block.device)
         return failures
 
     def read_tag(self, name: str) -> float:
