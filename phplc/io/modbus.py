@@ -29,6 +29,7 @@ from .tags import (
     coalesce,
     decode_block,
     write_blocks,
+    write_plan,
 )
 
 logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # pymodbus logs every failed connect; we log our own
@@ -182,6 +183,7 @@ class TagIO:
             mine = [t for t in read_tags if t.device == dev.name]
             self.read_blocks += coalesce(mine, max_gap=dev.max_gap)
         self.stale = StaleDetector(read_tags)
+        self._plans: dict[tuple[str, ...], list[Block]] = {}
 
     def start(self, wait_s: float = 0.0) -> bool:
         deadline = time.monotonic() + wait_s
@@ -220,7 +222,11 @@ class TagIO:
         """
         failures = []
         lost = set(skip)
-        for block, regs in write_blocks(self.tags, outputs):
+        key = tuple(outputs)
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = self._plans[key] = write_plan(self.tags, key)
+        for block, regs in write_blocks(self.tags, outputs, plan):
             q = Quality.COMM_ERROR if block.device in lost else self.links[block.device].write(block.start, regs)
             if q is not Quality.GOOD:
                 failures.append(f"{block.device}/{block.table}/{block.start}+{block.count}: {q.value}")

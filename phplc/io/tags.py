@@ -159,12 +159,18 @@ def bad_block(block: Block, quality: Quality) -> dict[str, TagValue]:
     return {tag.name: bad for tag, _ in block.tags}
 
 
-def write_blocks(tags: Mapping[str, Tag], values: Mapping[str, float]) -> list[tuple[Block, list[int]]]:
-    """Encode output values and coalesce them into as few write requests as possible."""
-    chosen = [tags[name] for name in values]
+def write_plan(tags: Mapping[str, Tag], names: Iterable[str]) -> list[Block]:
+    """The write requests for a set of output tags (computed once per set: the scan writes the same every time)."""
+    return coalesce([tags[name] for name in names], limit=MAX_WRITE_REGISTERS)
+
+
+def write_blocks(
+    tags: Mapping[str, Tag], values: Mapping[str, float], plan: Sequence[Block] | None = None
+) -> list[tuple[Block, list[int]]]:
+    """Encode output values into the requests of ``plan`` (default: coalesced now) as few as possible."""
     encoded = {name: engineering_to_raw(tags[name], v) for name, v in values.items()}
     out = []
-    for block in coalesce(chosen, limit=MAX_WRITE_REGISTERS):
+    for block in plan if plan is not None else write_plan(tags, values):
         regs = [0] * block.count
         for tag, off in block.tags:
             regs[off : off + tag.count] = encoded[tag.name]
