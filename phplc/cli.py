@@ -154,6 +154,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise worker_error[0]
     if not finished:
         return 1
+    if result.record_failure:
+        print(f"phplc: recording failed: {result.record_failure}", file=sys.stderr)
     print(
         f"phplc: {result.scans} scans, {result.stats.get('overruns', 0)} overruns, "
         f"log {', '.join(str(p) for p in result.files) or 'off'}, dropped {result.dropped}",

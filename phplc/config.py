@@ -337,7 +337,9 @@ class SafetyConfig(Model):
     ph_low_alarm: float = Field(5.0, ge=0, le=14)
     alarm_deadband: float = Field(0.2, ge=0, le=2)
     valve_discrepancy_pct: float = Field(10.0, gt=0, description="command vs position feedback alarm threshold")
-    valve_discrepancy_s: float = Field(30.0, gt=0, description="... sustained this long")
+    valve_discrepancy_s: float = Field(
+        120.0, gt=0, description="... sustained this long (longer than a full stroke of the slowest valve)"
+    )
 
     @model_validator(mode="after")
     def _alarms(self) -> SafetyConfig:

@@ -25,11 +25,15 @@ class EmulatorProcess:
         port_file = Path(self._dir.name) / "port"
         cmd = [sys.executable, "-m", "plant_emulator.cli", "--log-level", log_level, "serve"]
         cmd += ["--port", str(port), "--port-file", str(port_file), *args]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        # stderr to a file, not a pipe: an undrained pipe fills at 64 KiB of log lines and stalls the emulator.
+        self.stderr_path = Path(self._dir.name) / "stderr.log"
+        self._stderr = self.stderr_path.open("wb")
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=self._stderr)
         deadline = time.monotonic() + timeout_s
         while not (port_file.exists() and port_file.read_text().strip()):
             if self.proc.poll() is not None:
-                err = self.proc.stderr.read().decode(errors="replace") if self.proc.stderr else ""
+                self._stderr.close()
+                err = self.stderr_path.read_text(errors="replace")
                 self._dir.cleanup()
                 raise RuntimeError(f"plant-emulator exited with {self.proc.returncode}: {err.strip()[-2000:]}")
             if time.monotonic() > deadline:
@@ -47,8 +51,7 @@ class EmulatorProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        if self.proc.stderr is not None:
-            self.proc.stderr.close()
+        self._stderr.close()
         self._dir.cleanup()
         return int(self.proc.returncode)
 

@@ -198,7 +198,8 @@ def test_bad_conductivity_does_not_trip_and_the_feedforward_holds(
 def test_stuck_valve_is_alarmed_from_command_feedback_discrepancy(
     stuck: bool, make_emulator: EmulatorFactory, tmp_path: Path
 ) -> None:
-    """The operator opens CV200 by 15 %: a stuck stem raises acid_valve_discrepancy after 30 s, a free one does not."""
+    """The operator opens CV200 by 15 %: a stuck stem raises acid_valve_discrepancy after valve_discrepancy_s, a
+    free one does not."""
     emu = make_emulator(lockstep=True, seed=25, params=AT_OPERATING_POINT)
     rig = Rig.start(rig_config(emu.port, tmp_path))
     faults = FaultRegisters(emu.port)
@@ -209,7 +210,7 @@ def test_stuck_valve_is_alarmed_from_command_feedback_discrepancy(
         position = rig.scan()["x"]["acid_valve_position"]  # where the stem is (and, if stuck, stays)
         rig.engine.inbox.post(mode=Mode.MANUAL, acid_valve=position + 15.0)
         moved = len(rig.records)
-        rig.scan(450)
+        rig.scan(int(rig.svc.cfg.safety.valve_discrepancy_s / 0.1) + 150)
     finally:
         faults.close()
         rig.stop()
