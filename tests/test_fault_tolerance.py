@@ -99,6 +99,33 @@ class Rig:
         return [m.data for m in iter_messages(summary.files[0], topics=[topic])]
 
 
+def start_in_background(
+    cfg: Config,
+) -> tuple[Service, threading.Thread, list[dict[str, Any]], list[float]]:
+    """The service scanning in its own thread (real time), every record kept with the wall time it arrived."""
+    svc = Service(cfg)
+    engine = svc.start()
+    records: list[dict[str, Any]] = []
+    wall: list[float] = []
+
+    def on_scan(rec: dict[str, Any]) -> None:
+        wall.append(time.monotonic())
+        records.append(rec)
+
+    engine.on_scan = on_scan
+    worker = threading.Thread(target=svc.run, name="scan", daemon=True)
+    worker.start()
+    return svc, worker, records, wall
+
+
+def wait_for_auto(records: list[dict[str, Any]], why: str, timeout_s: float = 20.0) -> None:
+    """Until at least 20 scans ran and the last is in AUTO (bounded)."""
+    deadline = time.monotonic() + timeout_s
+    while len(records) < 20 or records[-1]["mode"] != "auto":
+        assert time.monotonic() < deadline, why
+        time.sleep(0.05)
+
+
 def summary_of(rec: dict[str, Any]) -> str:
     return f"scan {rec['scan']} mode {rec['mode']} comm_ok {rec['x']['comm_ok']} ph {rec['x']['ph']} {rec['alarms']}"
 
@@ -182,23 +209,9 @@ def test_emulator_process_killed_and_restarted_5s_later_in_real_time(
         scan={"clock": "realtime", "period_s": period},
         safety={"comm_loss_scans": COMM_LOSS_SCANS, "recover_scans": RECOVER_SCANS},
     )
-    svc = Service(cfg)
-    engine = svc.start()
-    records: list[dict[str, Any]] = []
-    wall: list[float] = []
-
-    def on_scan(rec: dict[str, Any]) -> None:
-        wall.append(time.monotonic())
-        records.append(rec)
-
-    engine.on_scan = on_scan
-    worker = threading.Thread(target=svc.run, name="scan", daemon=True)
-    worker.start()
+    svc, worker, records, wall = start_in_background(cfg)
     try:
-        deadline = time.monotonic() + 20
-        while len(records) < 20 or records[-1]["mode"] != "auto":
-            assert time.monotonic() < deadline, "no AUTO scans before the kill"
-            time.sleep(0.05)
+        wait_for_auto(records, "no AUTO scans before the kill")
         emulator_process.kill()
         killed_at = time.monotonic()
         time.sleep(5.0)
@@ -349,23 +362,9 @@ def test_half_open_link_in_real_time_overruns_are_counted_not_run_back_to_back(
             safety={"comm_loss_scans": COMM_LOSS_SCANS, "recover_scans": RECOVER_SCANS},
         )
         timeout = cfg.devices[0].timeout_s
-        svc = Service(cfg)
-        engine = svc.start()
-        records: list[dict[str, Any]] = []
-        wall: list[float] = []
-
-        def on_scan(rec: dict[str, Any]) -> None:
-            wall.append(time.monotonic())
-            records.append(rec)
-
-        engine.on_scan = on_scan
-        worker = threading.Thread(target=svc.run, name="scan", daemon=True)
-        worker.start()
+        svc, worker, records, wall = start_in_background(cfg)
         try:
-            deadline = time.monotonic() + 20
-            while len(records) < 20 or records[-1]["mode"] != "auto":
-                assert time.monotonic() < deadline, "no AUTO scans"
-                time.sleep(0.05)
+            wait_for_auto(records, "no AUTO scans")
             proxy.half_open()
             faulted_at = time.monotonic()
             while records[-1]["mode"] != "failsafe":
