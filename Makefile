@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test lint typecheck check bench bench-smoke experiments clean
+.PHONY: setup run test lint typecheck check bench bench-smoke ph7-study experiments clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -37,6 +37,11 @@ bench: $(STAMP)
 ## The same at tiny sizes, so the benchmarks cannot rot (asserts nothing about speed).
 bench-smoke: $(STAMP)
 	$(BIN)/python bench/run.py --quick
+	$(BIN)/python bench/ph7_study.py --quick
+
+## What holds pH 7 ± 0.2 and what does not: controller and plant variants, table and bench/ph7-study.json.
+ph7-study: $(STAMP)
+	$(BIN)/python bench/ph7_study.py
 
 ## The paper's experiments at full length; plots and reports into docs/experiments/.
 experiments: $(STAMP)

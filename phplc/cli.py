@@ -63,6 +63,8 @@ def summary(cfg: Config) -> str:
     )
     al, bl = cfg.flow_loops.acid, cfg.flow_loops.base
     lines.append(f"  flow PID acid Kp {al.kp} Ki {al.ki} Kd {al.kd}; base Kp {bl.kp} Ki {bl.ki} Kd {bl.kd}")
+    va, vb = cfg.valves.acid, cfg.valves.base
+    lines.append(f"  backlash compensation acid {va.backlash_pct} %, base {vb.backlash_pct} %")
     s = cfg.safety
     lines.append(
         f"  safety: FAILSAFE after {s.comm_loss_scans} bad scans -> valves {s.safe_acid_valve}/{s.safe_base_valve} %,"

@@ -12,6 +12,7 @@ import hashlib
 import json
 import math
 import tomllib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -214,6 +215,28 @@ class FlowLoopsConfig(Model):
     base_range: float = Field(1.0, gt=0, description="flow that is 100 % for the base loop (tag units)")
 
 
+class ValveCompensation(Model):
+    """What the controller knows about one control valve's play (see phplc/control/backlash.py)."""
+
+    backlash_pct: float = Field(
+        0.0,
+        ge=0,
+        lt=50,
+        description="play between command and stem, % of stroke (0: no compensation); measure it by reversing a "
+        "small step and noting how far the command must travel back before the flow moves",
+    )
+    min_reversal_pct: float = Field(
+        0.0, ge=0, description="reversals of the command smaller than this are left to the play (anti-chatter)"
+    )
+
+
+class ValvesConfig(Model):
+    """CV200 (acid) and CV210 (base): backlash compensation applied to every strategy's valve commands."""
+
+    acid: ValveCompensation = ValveCompensation()
+    base: ValveCompensation = ValveCompensation()
+
+
 class HybridConfig(Model):
     """How pH error becomes the base share of the total flow (see docs/strategy.md)."""
 
@@ -231,6 +254,14 @@ class HybridConfig(Model):
         gt=0,
         description="mol/L of excess base in the feed mix per unit of base share: C2 + 2·C1 (0.156 for 0.052 M)",
     )
+    acid_feed_mol_l: float = Field(
+        0.052,
+        ge=0,
+        description="H2SO4 feed concentration C1 for the characterizer's bisulfate term (0: strong acid–base "
+        "characterizer); with feedforward on, the conductivity estimate replaces it",
+    )
+    sulfate_k1: float = Field(1e3, gt=0, description="first dissociation constant of H2SO4 (paper §4)")
+    sulfate_k2: float = Field(0.012, gt=0, description="second dissociation constant of H2SO4 (paper §4)")
     proportional_gain: float = Field(
         4.0, ge=0, description="characterized proportional path: loop gain on the excess-base error (0: off)"
     )
@@ -243,6 +274,14 @@ class HybridConfig(Model):
         description="the trim is armed once |pH error| has come inside this band (Table 3's mid sets, −1…1) after "
         "start-up or a setpoint change; before that the characterized path alone acts, so an approach does not wind "
         "the trim up, and once armed it integrates everywhere, so a load change is removed",
+    )
+    trim_slope_ph: float | None = Field(
+        7.0,
+        ge=0,
+        le=14,
+        description="the trim's gain follows the titration curve's slope, but never beyond its slope at this pH "
+        "(None: no cap): far from neutral pH says little about the share, and a bias learned there at full "
+        "speed is too coarse by orders of magnitude for neutral, where it is carried after a setpoint change",
     )
     trim_hold_flow_error: float = Field(
         0.05,
@@ -389,6 +428,7 @@ class Config(Model):
     strategy: StrategyConfig = StrategyConfig()
     fuzzy: FuzzyConfig = FuzzyConfig()
     flow_loops: FlowLoopsConfig = FlowLoopsConfig()
+    valves: ValvesConfig = ValvesConfig()
     setpoint: SetpointConfig = SetpointConfig()
     safety: SafetyConfig = SafetyConfig()
     record: RecordConfig = RecordConfig()
@@ -503,6 +543,18 @@ def _format(exc: ValidationError) -> list[str]:
         else:
             out.append(f"{path}: {msg}")
     return out
+
+
+def merge_patch(into: dict[str, Any], patch: Mapping[str, Any]) -> dict[str, Any]:
+    """Apply ``patch`` to config data in place: its tables merge into ``into``'s tables, its other values replace.
+
+    How experiments, tests and studies derive a config from a shipped one; returns ``into``."""
+    for k, v in patch.items():
+        if isinstance(v, Mapping) and isinstance(into.get(k), dict):
+            merge_patch(into[k], v)
+        else:
+            into[k] = v
+    return into
 
 
 def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:

@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from plant_emulator.process import EmulatorProcess
 
-from .config import Config, ConfigError, load_config, parse_config
+from .config import Config, ConfigError, load_config, merge_patch, parse_config
 from .logread import iter_messages
 from .service import Service
 
@@ -85,20 +85,11 @@ def load_scenario(name_or_path: str) -> tuple[Scenario, Path]:
         ) from exc
 
 
-def _merge(into: dict[str, Any], patch: Mapping[str, Any]) -> dict[str, Any]:
-    for k, v in patch.items():
-        if isinstance(v, Mapping) and isinstance(into.get(k), dict):
-            _merge(into[k], v)
-        else:
-            into[k] = v
-    return into
-
-
 # -- running ----------------------------------------------------------------------------------------------------------
 def variant_config(base: Config, scenario: Scenario, variant: Variant, port: int, log_dir: Path) -> Config:
     data = base.model_dump(mode="json")
-    _merge(data, scenario.controller)
-    _merge(data, variant.controller)
+    merge_patch(data, scenario.controller)
+    merge_patch(data, variant.controller)
     for dev in data["devices"]:
         dev["host"], dev["port"] = "127.0.0.1", port
     data["scan"]["clock"] = "lockstep"
@@ -367,7 +358,8 @@ def report(scenario: Scenario, metrics: Mapping[str, Any], results: Sequence[Map
         lines.append(
             "The emulator is calibrated only from the paper's plant facts (docs/plant-model.md); it was not tuned "
             "to meet these targets. See docs/strategy.md, 'What the plant allows at pH 7', for the measured limit "
-            "at pH 7: the flow loops' delivered base share fluctuates ~25× more than pH 7 ± 0.2 tolerates."
+            "at pH 7 (make ph7-study): the flow meters' noise, passed on by the flow loops, moves the delivered base "
+            "share ~50× more than the pH 7 ± 0.2 band is wide; with 10× quieter meters the same controller holds it."
         )
         lines += [f"- {r['label']}: measured {_fmt(r['measured'])}, bound {r['op']} {r['value']:g}." for r in missed]
     lines += ["", "![plot](plot.png)", ""]

@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from phplc.config import Config, load_config, parse_config
+from phplc.config import Config, load_config, merge_patch, parse_config
 from plant_emulator.params import PlantParams
 from plant_emulator.plant import Plant
 from plant_emulator.registers import ModbusMapSettings, RegisterMap
@@ -51,17 +51,4 @@ def controller_config(port: int, tmp_path: Path, **changes: Any) -> Config:
     data = load_config(EMULATOR_TOML).model_dump(mode="json")
     data["devices"][0]["port"] = port
     data["record"]["directory"] = str(tmp_path / "logs")
-    for key, value in changes.items():
-        if isinstance(value, dict) and isinstance(data.get(key), dict):
-            _merge(data[key], value)
-        else:
-            data[key] = value
-    return parse_config(data, "test-config")
-
-
-def _merge(into: dict[str, Any], patch: dict[str, Any]) -> None:
-    for k, v in patch.items():
-        if isinstance(v, dict) and isinstance(into.get(k), dict):
-            _merge(into[k], v)
-        else:
-            into[k] = v
+    return parse_config(merge_patch(data, changes), "test-config")

@@ -17,6 +17,7 @@ import pytest
 from phplc.logread import is_finished, iter_messages
 from phplc.scan import ConfigMismatch
 from phplc.service import Service
+from plant_emulator.params import PlantParams
 from plant_emulator.process import EmulatorProcess
 
 from .conftest import ROOT, EmulatorFactory, controller_config
@@ -44,23 +45,25 @@ def first_time_within(records: list[dict[str, Any]], t0: float, target: float, b
     return None
 
 
+STEP_TO_10_AND_BACK = {"value": 7.0, "schedule": [{"at_s": 1200.0, "ph": 10.0}, {"at_s": 1500.0, "ph": 7.0}]}
+
+
 def test_hybrid_from_acid_tank_to_7_then_10_and_back(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    """The shipped plant and config. pH 7 ± 0.2 is not held here: the flow meters' noise, passed to the flows by
+    the flow loops, moves the delivered share 50× more than that band allows (docs/strategy.md, make ph7-study);
+    the next test shows the same controller holding it once the meters allow. The legal band 7 ± 1 is held."""
     emu = make_emulator(lockstep=True, seed=3)
-    cfg = controller_config(
-        emu.port,
-        tmp_path,
-        setpoint={"value": 7.0, "schedule": [{"at_s": 1200.0, "ph": 10.0}, {"at_s": 1500.0, "ph": 7.0}]},
-    )
+    cfg = controller_config(emu.port, tmp_path, setpoint=STEP_TO_10_AND_BACK)
     records, result = run_service(cfg, 1800.0)
     assert len(records) == 18000 and records[-1]["t"] == pytest.approx(1799.9)
     assert records[0]["x"]["ph"] == pytest.approx(3.0, abs=0.1)  # the acid-filled tank
     assert all(r["mode"] == "auto" and r["write_ok"] for r in records)
-    # From pH 3 into the legal band 7 ± 1, and held around 7 (see docs/strategy.md for why not ±0.2 here).
+    # From pH 3 into the legal band 7 ± 1, and held there.
     reach = first_time_within(records, 0.0, 7.0, 1.0)
-    assert reach is not None and reach < 900.0
+    assert reach is not None and reach < 600.0
     late = ph_series(records, 900.0, 1200.0)
-    assert abs(statistics.fmean(late) - 7.0) < 0.5
-    assert sum(abs(p - 7.0) <= 1.0 for p in late) / len(late) > 0.8
+    assert abs(statistics.fmean(late) - 7.0) < 0.3
+    assert sum(abs(p - 7.0) <= 1.0 for p in late) / len(late) >= 0.99
     # Step to 10: inside ±0.2 within 90 s and held there.
     up = first_time_within(records, 1200.0, 10.0, 0.2)
     assert up is not None and up < 90.0
@@ -69,10 +72,43 @@ def test_hybrid_from_acid_tank_to_7_then_10_and_back(make_emulator: EmulatorFact
     # And back: into 7 ± 1 within 300 s.
     down = first_time_within(records, 1500.0, 7.0, 1.0)
     assert down is not None and down < 300.0
+    reach_02 = first_time_within(records, 0.0, 7.0, 0.2)
+    in_02 = sum(abs(p - 7.0) <= 0.2 for p in late) / len(late)
+    print(
+        f"\nshipped: 7±1 at {reach:.1f} s, first 7±0.2 at {reach_02} s; 900–1200 s: mean {statistics.fmean(late):.3f},"
+        f" in ±0.2 {in_02:.3f}; up {up:.1f} s (held max {max(abs(p - 10.0) for p in held):.3f}); back ±1 {down:.1f} s"
+    )
     # Everything went to the log, which is finished and holds every scan.
     assert result.dropped == 0 and len(result.files) == 1 and is_finished(result.files[0])
     logged = [m.data["scan"] for m in iter_messages(result.files[0], topics=["/scan"])]
     assert logged == list(range(18000))
+
+
+def test_hybrid_holds_7_within_0p2_when_the_flow_meters_allow(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    """The issue's test in full — from pH 3 to 7 held within ±0.2, a step to 10 and back, held again — on the
+    emulator with flow meters 30× quieter than shipped (0.0007 % of span); nothing else changed."""
+    data = PlantParams.default().model_dump()
+    for line in ("acid_line", "base_line"):
+        data[line]["flow_transmitter"]["noise_sd_lpm"] = 7e-6
+    emu = make_emulator(lockstep=True, seed=3, params=PlantParams.model_validate(data))
+    cfg = controller_config(emu.port, tmp_path, setpoint=STEP_TO_10_AND_BACK)
+    records, result = run_service(cfg, 2400.0)
+    assert len(records) == 24000 and all(r["mode"] == "auto" and r["write_ok"] for r in records)
+    assert records[0]["x"]["ph"] == pytest.approx(3.0, abs=0.1)
+    reach = first_time_within(records, 0.0, 7.0, 0.2)
+    assert reach is not None and reach < 600.0
+    assert max(abs(p - 7.0) for p in ph_series(records, 700.0, 1200.0)) <= 0.2
+    up = first_time_within(records, 1200.0, 10.0, 0.2)
+    assert up is not None and up < 90.0
+    assert max(abs(p - 10.0) for p in ph_series(records, 1200.0 + up + 30.0, 1500.0)) <= 0.2
+    down = first_time_within(records, 1500.0, 7.0, 0.2)
+    assert down is not None and down < 400.0
+    assert max(abs(p - 7.0) for p in ph_series(records, 1950.0, 2400.0)) <= 0.2
+    print(
+        f"\nquiet meters: 7±0.2 at {reach:.1f} s, max dev 700–1200 s"
+        f" {max(abs(p - 7.0) for p in ph_series(records, 700.0, 1200.0)):.3f}; up {up:.1f} s; back ±0.2 {down:.1f} s"
+    )
+    assert result.dropped == 0 and is_finished(result.files[0])
 
 
 def test_lockstep_refuses_a_mismatched_step_length(make_emulator: EmulatorFactory, tmp_path: Path) -> None:

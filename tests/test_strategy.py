@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from phplc.config import Config, FeedforwardConfig, HybridConfig, load_config, parse_config
+from phplc.config import Config, FeedforwardConfig, HybridConfig, load_config, merge_patch, parse_config
 from phplc.control.strategy import (
     Feedforward,
     ProcessInputs,
@@ -52,20 +52,12 @@ METER_K: dict[Electrolyte, float] = {
 }
 
 
-def _merge(into: dict[str, Any], patch: dict[str, Any]) -> None:
-    for k, v in patch.items():
-        if isinstance(v, dict) and isinstance(into.get(k), dict):
-            _merge(into[k], v)
-        else:
-            into[k] = v
-
-
 def config(**sections: Any) -> Config:
     """config/emulator.toml with ``sections`` merged in; a 201-point fuzzy table (the properties tested here do not
     depend on the table's resolution, and building the default 2001 points costs ~0.4 s a controller)."""
     data = copy.deepcopy(BASE)
     data["fuzzy"]["table_points"] = 201
-    _merge(data, sections)
+    merge_patch(data, sections)
     return parse_config(data, "test")
 
 
@@ -127,6 +119,24 @@ def test_titration_slope_is_the_derivative_of_the_characterizer() -> None:
         assert titration_slope(ph, e) == pytest.approx(numeric, rel=1e-6)
     assert titration_slope(7.0, e) == pytest.approx(math.log(10.0) * 2e-7 / e, rel=1e-12)
     assert excess_base(7.0) == 0.0 and excess_base(3.0) == pytest.approx(-1e-3 + 1e-11, rel=1e-12)
+
+
+@pytest.mark.parametrize(("c1", "c2"), [(0.052, 0.052), (0.03, 0.07), (0.1, 0.04)])
+def test_characterizer_given_the_sulfate_is_exact(c1: float, c2: float) -> None:
+    """With the tank's sulfate α, excess_base(pH, α) is β − 2α itself, from pH 1.5 to 12.5."""
+    for s in np.linspace(0.05, 0.95, 181):
+        alpha, beta = (1.0 - s) * c1, s * c2
+        ph = chemistry.ph(alpha, beta)
+        x_true = beta - 2.0 * alpha
+        assert excess_base(ph, alpha) == pytest.approx(x_true, rel=1e-9, abs=1e-15)
+
+
+def test_titration_slope_with_sulfate_is_the_derivative_of_the_characterizer() -> None:
+    e, alpha = 0.156, 0.0173
+    for ph in np.linspace(1.0, 13.0, 49):
+        h = 1e-6
+        numeric = (excess_base(ph + h, alpha) - excess_base(ph - h, alpha)) / (2 * h) / e
+        assert titration_slope(ph, e, alpha) == pytest.approx(numeric, rel=1e-6)
 
 
 # --- conductivity feedforward -----------------------------------------------------------------------------------
@@ -196,8 +206,11 @@ def test_strategy_uses_the_feedforward_share_and_concentrations() -> None:
     out = s.step(ProcessInputs(7.0, 0.25, 0.5, kappa(c1, "h2so4"), kappa(c2, "naoh")), 7.0, DT)
     assert out.feedforward_share == pytest.approx(2 * c1 / (2 * c1 + c2), rel=1e-9)
     assert out.acid_conc_est == pytest.approx(c1, rel=1e-9) and out.base_conc_est == pytest.approx(c2, rel=1e-9)
-    # At the setpoint the share is the stoichiometric one (plus x_sp/E = 0 at pH 7).
-    assert out.base_share == pytest.approx(out.feedforward_share, rel=1e-12)
+    # At the setpoint the share is the one whose mix of these feeds is at pH 7 (the characterizer knows sulfate's
+    # buffering: the stoichiometric share gives pH 7.19 here).
+    assert out.base_share == pytest.approx(out.feedforward_share, abs=2e-6)
+    assert chemistry.ph((1 - out.base_share) * c1, out.base_share * c2) == pytest.approx(7.0, abs=0.005)
+    assert chemistry.ph((1 - out.feedforward_share) * c1, out.feedforward_share * c2) > 7.15
     assert out.base_flow_sp == pytest.approx(out.base_share * h.total_flow, rel=1e-12)
     rich = s.step(ProcessInputs(7.0, 0.25, 0.5, kappa(0.2, "h2so4"), kappa(0.001, "naoh")), 7.0, 1e3)
     assert rich.feedforward_share == h.share_max  # clamped

@@ -6,12 +6,13 @@ experiment-3 baseline). ``pid``: one PID on pH sets the base share; the flow loo
 
 The velocity form and its titration-gain schedule are explained in docs/strategy.md: the fuzzy output is a *rate*,
 so the share stops moving only at zero error (the zero steady-state offset of the paper's Table 3 note), and that
-rate is scaled by the local inverse slope of a strong acid–base titration curve so the loop gain stays about the same
-from pH 3 to pH 11, where the process gain varies by four orders of magnitude.
+rate is scaled by the local inverse slope of the sulfate titration curve so the loop gain stays about the same from
+pH 3 to pH 11, where the process gain varies by four orders of magnitude. Every strategy's valve commands pass
+through a backlash compensator (phplc/control/backlash.py) on their way to safety.
 
 A bad (NaN) input never enters a block: the strategy holds its state and outputs, and the safety block downstream
 decides when holding becomes FAILSAFE. When safety overrode last scan's outputs, ``step`` is told what the valves
-actually received, and the PIDs track it so that handing back is bumpless.
+actually received, and the compensators and PIDs track it so that handing back is bumpless.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..config import ConductivityCell, Config, FeedforwardConfig, HybridConfig, PidConfig
+from ..config import ConductivityCell, Config, FeedforwardConfig, HybridConfig, PidConfig, ValveCompensation
+from .backlash import BacklashCompensator
 from .fuzzy import FuzzyBlock
 from .pid import Pid, PidOutput
 
@@ -72,20 +74,44 @@ def make_pid(cfg: PidConfig, initial_output: float = 0.0) -> Pid:
     )
 
 
-def excess_base(ph: float) -> float:
-    """The titration characterizer: excess strong base [OH⁻] − [H⁺] (mol/L) of a solution at ``ph``.
+def make_compensator(cfg: ValveCompensation, initial: float) -> BacklashCompensator:
+    return BacklashCompensator(cfg.backlash_pct, min_reversal=cfg.min_reversal_pct, initial=initial)
 
-    For a strong acid–strong base mix it is linear in the reagent ratio, which makes the loop linear where the pH
-    scale is not. Sulfate is not quite that: its error is [HSO4⁻] ≈ α·h/(K2 + h), under 2e-4 relative above pH 9
-    (falling 100× per pH unit), but below pH 6 the true excess acid is ~2.4× what this says at the nominal mix
-    (~0.4 pH); the fuzzy trim removes the resulting offset.
+
+def bisulfate_buffer(ph: float, sulfate: float, k1: float, k2: float) -> float:
+    """[HSO4⁻] + 2·[H2SO4] (mol/L) at ``ph`` in a solution of total sulfate ``sulfate``: the acid that sulfate holds
+    back from the free [H⁺], which a strong acid–base characterizer would miss."""
+    h = 10.0 ** (-ph)
+    return float(sulfate * (k1 * h + 2.0 * h * h) / (h * h + k1 * h + k1 * k2))
+
+
+def excess_base(ph: float, sulfate: float = 0.0, k1: float = 1e3, k2: float = 0.012) -> float:
+    """The titration characterizer: excess strong base β − 2α (mol/L) of a sulfate solution at ``ph``.
+
+    From the charge balance of the paper's model (eqs. 5–10): β − 2α = [OH⁻] − [H⁺] − [HSO4⁻] − 2[H2SO4]. It is
+    linear in the reagent ratio, which makes the loop linear where the pH scale is not. Exact given the tank's total
+    sulfate α (``sulfate``); the strategy estimates α from the acid share and concentration. With ``sulfate`` 0 it
+    is the strong acid–strong base curve, which below pH 6 sees only ~40 % of the acid and puts sulfate's
+    equivalence point at pH 7.25 instead of 7.
     """
-    return float(10.0 ** (ph - 14.0) - 10.0 ** (-ph))
+    x = 10.0 ** (ph - 14.0) - 10.0 ** (-ph)
+    return float(x - bisulfate_buffer(ph, sulfate, k1, k2)) if sulfate > 0.0 else float(x)
 
 
-def titration_slope(ph: float, excess_per_share: float) -> float:
-    """Base share change per pH unit at ``ph`` on the strong acid–base titration curve: d(share)/d(pH)."""
-    return float(LN10 * (10.0 ** (ph - 14.0) + 10.0 ** (-ph)) / excess_per_share)
+def titration_slope(
+    ph: float, excess_per_share: float, sulfate: float = 0.0, k1: float = 1e3, k2: float = 0.012
+) -> float:
+    """Base share change per pH unit at ``ph`` on the titration curve: d(share)/d(pH) = d(excess_base)/dpH / E."""
+    h = 10.0 ** (-ph)
+    slope = 10.0 ** (ph - 14.0) + h
+    if sulfate > 0.0:
+        # d/dpH of −α·(k1·h + 2h²)/(h² + k1·h + k1·k2), with dh/dpH = −ln10·h.
+        n = k1 * h + 2.0 * h * h
+        d = h * h + k1 * h + k1 * k2
+        dn = k1 + 4.0 * h
+        dd = 2.0 * h + k1
+        slope += sulfate * h * (dn * d - n * dd) / (d * d)
+    return float(LN10 * slope / excess_per_share)
 
 
 def kohlrausch_concentration(cell: ConductivityCell, kappa: float) -> float:
@@ -138,19 +164,37 @@ class Feedforward:
 class ShareLoop:
     """pH error → base share: characterized proportional path plus the fuzzy velocity trim.
 
-    share = base + trim + (K·(x_sp − x) + x_sp)/E, with x = excess_base(pH), E = excess base per unit share;
+    share = base + trim + (K·(x_sp − x) + x_sp)/E, with x = excess_base(pH, α̂), E = excess base per unit share;
     d(trim)/dt = trim_rate·(u/100)·g, u the fuzzy output on the pH error e and g the titration curve's secant
     slope between pH and setpoint, (x_sp − x)/(E·e) — the local slope at the setpoint when e → 0. The secant
-    makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape.
+    makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape; it is capped at
+    the slope at ``trim_slope_ph``, because a share bias learned where the curve is flat is too coarse for neutral.
     """
 
-    __slots__ = ("_armed", "_setpoint", "cfg", "trim")
+    __slots__ = ("_armed", "_cache", "_cache_key", "_setpoint", "cfg", "trim")
 
     def __init__(self, cfg: HybridConfig) -> None:
         self.cfg = cfg
         self.trim = 0.0
         self._armed = False  # the error has been inside trim_band since start-up / the last setpoint change
         self._setpoint = NAN
+        # (x_sp, slope cap) for the last (setpoint, E, sulfate): they change only with those, not every scan.
+        self._cache_key = (NAN, NAN, NAN)
+        self._cache = (NAN, math.inf)
+
+    def _setpoint_terms(self, setpoint: float, excess_per_share: float, sulfate: float) -> tuple[float, float]:
+        key = (setpoint, excess_per_share, sulfate)
+        if key != self._cache_key:
+            cfg = self.cfg
+            k1, k2 = cfg.sulfate_k1, cfg.sulfate_k2
+            x_sp = excess_base(setpoint, sulfate, k1, k2)
+            cap = (
+                math.inf
+                if cfg.trim_slope_ph is None
+                else titration_slope(cfg.trim_slope_ph, excess_per_share, sulfate, k1, k2)
+            )
+            self._cache_key, self._cache = key, (x_sp, cap)
+        return self._cache
 
     def step(
         self,
@@ -161,8 +205,10 @@ class ShareLoop:
         excess_per_share: float,
         dt: float,
         hold: bool,
+        sulfate: float = 0.0,
     ) -> float:
-        """``hold``: the flows do not follow their setpoints (start-up, saturation, override): do not integrate.
+        """``sulfate``: the tank's estimated total sulfate α (mol/L) for the characterizer (0: strong acid–base).
+        ``hold``: the flows do not follow their setpoints (start-up, saturation, override): do not integrate.
         After start-up or a setpoint change the trim waits until the error first comes inside ``trim_band``: during
         that approach the characterized path does the work (once the tank is neutral its history does not matter,
         the invariants are linear), so integrating would only wind up. Once armed it integrates everywhere, so a
@@ -170,11 +216,17 @@ class ShareLoop:
         cfg = self.cfg
         # The characterizer lives on the aqueous pH scale; a garbled but finite reading must not overflow 10**pH.
         ph = min(max(ph, 0.0), 14.0)
-        x_sp = excess_base(setpoint)
-        x = excess_base(ph)
+        k1, k2 = cfg.sulfate_k1, cfg.sulfate_k2
+        x_sp, g_cap = self._setpoint_terms(setpoint, excess_per_share, sulfate)
+        x = excess_base(ph, sulfate, k1, k2)
         p = (cfg.proportional_gain * (x_sp - x) + x_sp) / excess_per_share
         e = setpoint - ph
-        g = (x_sp - x) / (excess_per_share * e) if abs(e) > 1e-06 else titration_slope(setpoint, excess_per_share)
+        g = (
+            (x_sp - x) / (excess_per_share * e)
+            if abs(e) > 1e-06
+            else titration_slope(setpoint, excess_per_share, sulfate, k1, k2)
+        )
+        g = min(g, g_cap)
         if setpoint != self._setpoint:
             self._setpoint = setpoint
             self._armed = False
@@ -215,7 +267,9 @@ class Strategy:
         self.ff = Feedforward(cfg.strategy.feedforward) if cfg.strategy.feedforward.enabled else None
         self._share = s0
         self._ff_share = NAN
-        self._valves = (self.acid_pid.last_output, self.base_pid.last_output)
+        self._valves = (self.acid_pid.last_output, self.base_pid.last_output)  # before backlash compensation
+        self.acid_comp = make_compensator(cfg.valves.acid, self._valves[0])
+        self.base_comp = make_compensator(cfg.valves.base, self._valves[1])
 
     def _flows_off_setpoint(self, x: ProcessInputs) -> bool:
         """Whether last scan's flow setpoints are not being met (so the outer loop must not integrate)."""
@@ -234,9 +288,10 @@ class Strategy:
         """One scan. ``applied``: the valve commands actually written last scan, if safety overrode them."""
         h = self.hybrid
         if applied is not None:
-            self.acid_pid.track(applied[0])
-            self.base_pid.track(applied[1])
-            self._valves = applied
+            # What the loops must continue from is the command that, compensated, writes what was applied.
+            self._valves = (self.acid_comp.track(applied[0]), self.base_comp.track(applied[1]))
+            self.acid_pid.track(self._valves[0])
+            self.base_pid.track(self._valves[1])
         c1 = c2 = NAN
         if self.ff is not None:
             c1, c2, ff_share = self.ff.step(x.acid_conductivity, x.base_conductivity, dt)
@@ -245,8 +300,12 @@ class Strategy:
         base = self._ff_share if math.isfinite(self._ff_share) else h.initial_base_share
         excess_per_share = h.excess_per_share
         # Floored: from (near-)water readings E is tiny, and the P path's 1/E would overflow to inf − inf = NaN.
+        acid_conc = h.acid_feed_mol_l
         if self.ff is not None and math.isfinite(c1) and math.isfinite(c2) and c2 + 2.0 * c1 >= MIN_EXCESS_PER_SHARE:
             excess_per_share = c2 + 2.0 * c1
+            acid_conc = c1
+        # The tank's total sulfate near the operating point: the acid's share of the flow times its concentration.
+        sulfate = (1.0 - base) * acid_conc
 
         u = NAN
         ph_out: PidOutput | None = None
@@ -262,7 +321,7 @@ class Strategy:
             else:
                 u = self.fuzzy.step(setpoint - ph).output
                 hold = applied is not None or self._flows_off_setpoint(x)
-                self._share = self.loop.step(u, ph, setpoint, base, excess_per_share, dt, hold)
+                self._share = self.loop.step(u, ph, setpoint, base, excess_per_share, dt, hold, sulfate)
         share = self._share
         f_tot = h.total_flow
         acid_sp, base_sp = (1.0 - share) * f_tot, share * f_tot
@@ -292,8 +351,8 @@ class Strategy:
                 holding = True
         self._valves = (acid_valve, base_valve)
         return StrategyOutput(
-            acid_valve=acid_valve,
-            base_valve=base_valve,
+            acid_valve=self.acid_comp.step(acid_valve),
+            base_valve=self.base_comp.step(base_valve),
             fuzzy_output=u,
             base_share=share,
             feedforward_share=self._ff_share,

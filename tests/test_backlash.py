@@ -1,0 +1,131 @@
+"""Backlash compensation against the emulator's own valve model, its bumpless hand-over, and its config."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from phplc.config import ConfigError, load_config, parse_config
+from phplc.control.backlash import BacklashCompensator
+from phplc.control.strategy import ProcessInputs, Strategy
+from plant_emulator.params import ValveParams
+from plant_emulator.plant import Valve
+
+from .conftest import EMULATOR_TOML
+
+PLAY = 2.5  # % of stroke, config/plant.toml
+# The emulator stretches the command by (100 + b)/100 so that 0 and 100 still close and open fully: in command units
+# its play is b/(1 + b/100).
+PLAY_IN_COMMAND_UNITS = PLAY / (1.0 + PLAY / 100.0)
+
+# Reversals both larger and smaller than the play; 50 and 53 are each reached from above and from below.
+WALK = [50.0, 55.0, 53.0, 50.0, 45.0, 50.0, 53.0, 51.5, 53.0, 60.0, 50.0, 40.0, 50.0]
+
+
+def stem_targets(commands: list[float], width: float) -> list[tuple[float, float]]:
+    """(desired command, where the emulator's play leaves the stem's target) along ``commands``."""
+    valve = Valve(ValveParams(deadband_pct=PLAY), command_pct=commands[0])
+    comp = BacklashCompensator(width, initial=commands[0])
+    out = []
+    for c in commands:
+        valve.set_command(comp.step(c))
+        out.append((c, valve.target_pct))
+    return out
+
+
+def hysteresis(pairs: list[tuple[float, float]]) -> float:
+    """Largest spread of stem targets reached at one desired command (from above and from below)."""
+    by_command: dict[float, list[float]] = {}
+    for c, t in pairs[1:]:
+        by_command.setdefault(c, []).append(t)
+    return max(max(ts) - min(ts) for ts in by_command.values())
+
+
+def test_without_compensation_the_play_makes_the_stem_hysteretic() -> None:
+    assert hysteresis(stem_targets(WALK, 0.0)) == pytest.approx(PLAY, rel=0.03)
+
+
+def test_exact_compensation_removes_the_hysteresis() -> None:
+    pairs = stem_targets(WALK, PLAY_IN_COMMAND_UNITS)
+    assert hysteresis(pairs) < 1e-9
+    # and the stem then follows the command one to one, up to the emulator's fixed stretch
+    slope = (pairs[2][1] - pairs[1][1]) / (pairs[2][0] - pairs[1][0])
+    assert all(abs((t1 - t0) - slope * (c1 - c0)) < 1e-9 for (c0, t0), (c1, t1) in itertools.pairwise(pairs[1:]))
+
+
+@pytest.mark.parametrize("error", [-0.2, 0.2])
+def test_a_wrong_width_leaves_only_the_difference(error: float) -> None:
+    width = PLAY_IN_COMMAND_UNITS * (1.0 + error)
+    assert hysteresis(stem_targets(WALK, width)) == pytest.approx(abs(error) * PLAY, rel=0.05)
+
+
+def test_the_first_move_takes_up_half_the_play_and_reversals_jump_the_whole_play() -> None:
+    comp = BacklashCompensator(2.0, initial=50.0)
+    assert comp.direction == 0.0 and comp.step(50.0) == 50.0  # a settled valve sits mid-gap
+    assert comp.step(51.0) == 52.0 and comp.direction == 1.0
+    assert comp.step(51.5) == 52.5
+    assert comp.step(51.4) == 50.4 and comp.direction == -1.0
+    assert comp.step(51.4) == 50.4  # no move, no change
+
+
+def test_reversals_smaller_than_min_reversal_are_left_to_the_play() -> None:
+    comp = BacklashCompensator(2.0, min_reversal=0.5, initial=50.0)
+    comp.step(51.0)
+    assert comp.step(50.7) == pytest.approx(51.7) and comp.direction == 1.0  # 0.3 back: still rising side
+    assert comp.step(51.2) == pytest.approx(52.2) and comp.direction == 1.0
+    assert comp.step(50.6) == pytest.approx(49.6) and comp.direction == -1.0  # 0.6 back: reversed
+
+
+def test_output_stays_within_limits() -> None:
+    comp = BacklashCompensator(5.0, initial=1.0)
+    assert comp.step(0.0) == 0.0  # falling: −2.5, clamped
+    assert comp.step(99.0) == 100.0  # rising: 101.5, clamped
+    assert comp.step(1.0) == 0.0
+
+
+def test_zero_width_is_the_identity() -> None:
+    comp = BacklashCompensator(0.0, initial=10.0)
+    assert [comp.step(c) for c in WALK] == WALK
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    width=st.floats(0.0, 10.0),
+    history=st.lists(st.floats(0.0, 100.0), min_size=1, max_size=20),
+    written=st.floats(0.0, 100.0),
+)
+def test_track_returns_the_command_that_writes_what_was_written(
+    width: float, history: list[float], written: float
+) -> None:
+    comp = BacklashCompensator(width, initial=history[0])
+    for c in history:
+        comp.step(c)
+    equivalent = comp.track(written)
+    assert comp.step(equivalent) == pytest.approx(written, abs=1e-9)
+
+
+@pytest.mark.parametrize("bad", [{"backlash_pct": -1.0}, {"backlash_pct": 60.0}, {"min_reversal_pct": -0.1}])
+def test_config_errors_name_the_key(bad: dict[str, float]) -> None:
+    data = load_config(EMULATOR_TOML).model_dump(mode="json")
+    data["valves"]["base"].update(bad)
+    with pytest.raises(ConfigError) as err:
+        parse_config(data, "t")
+    assert f"valves.base.{next(iter(bad))}" in str(err.value)
+
+
+def test_the_strategy_writes_compensated_commands_and_records_the_loops_own() -> None:
+    data = load_config(EMULATOR_TOML).model_dump(mode="json")
+    assert data["valves"]["acid"]["backlash_pct"] == PLAY  # the shipped emulator config compensates
+    data["valves"]["acid"]["backlash_pct"] = 4.0
+    s = Strategy(parse_config(data, "t"))
+    x = ProcessInputs(ph=7.0, acid_flow=0.10, base_flow=0.6)  # acid below its setpoint (0.25), base above (0.5)
+    first = s.step(x, 7.0, 0.1)
+    assert first.acid_pid is not None and first.acid_valve == first.acid_pid.output  # start: bumpless, no move yet
+    out = s.step(x, 7.0, 0.1)
+    assert out.acid_pid is not None and out.base_pid is not None
+    assert out.acid_pid.output > first.acid_pid.output and out.base_pid.output < first.base_valve
+    assert out.acid_valve == pytest.approx(out.acid_pid.output + 2.0)  # rising: half the 4 % play added
+    assert out.base_valve == pytest.approx(out.base_pid.output - 1.25)  # falling: half the 2.5 % play taken off
