@@ -38,6 +38,7 @@ class ControllerInputs:
     acid_valve_position: float = NAN
     base_valve_position: float = NAN
     comm_ok: bool = True
+    recording_ok: bool = True  # the scan log still writes (the engine clears it on a recorder failure)
     setpoint_override: float | None = None
     operator: OperatorRequest | None = None
 
@@ -85,6 +86,7 @@ class Controller:
                 acid_valve_position=_usable(x.acid_valve_position),
                 base_valve_position=_usable(x.base_valve_position),
                 uses_flows=self.strategy.kind != "fuzzy",
+                recording_ok=x.recording_ok,
             ),
             (st.acid_valve, st.base_valve),
             x.dt,

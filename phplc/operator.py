@@ -57,6 +57,7 @@ ALARM_BITS = (
     "ph_low",
     "acid_valve_discrepancy",
     "base_valve_discrepancy",
+    "recording_failed",
 )
 ALARM_OTHER_BIT = 15
 #: Bits of the ``status`` register.

@@ -31,6 +31,7 @@ class SafetyInputs:
     acid_valve_position: float = math.nan  # position feedback, NaN when absent or bad
     base_valve_position: float = math.nan
     uses_flows: bool = True  # the `fuzzy` strategy needs no flow measurement
+    recording_ok: bool = True  # False once the scan log has failed (disk full, I/O error): an alarm, not a trip
 
 
 @dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
@@ -143,6 +144,8 @@ class Safety:
             alarms.add("bad_acid_flow")
         if x.uses_flows and not x.base_flow_ok:
             alarms.add("bad_base_flow")
+        if not x.recording_ok:
+            alarms.add("recording_failed")
         if ph_ok:
             self._hysteresis(alarms, "ph_high", x.ph > cfg.ph_high_alarm, x.ph < cfg.ph_high_alarm - cfg.alarm_deadband)
             self._hysteresis(alarms, "ph_low", x.ph < cfg.ph_low_alarm, x.ph > cfg.ph_low_alarm + cfg.alarm_deadband)

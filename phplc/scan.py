@@ -356,6 +356,7 @@ class ScanEngine:
         self.first_good_scan = threading.Event()
         self._mode: Mode | None = None
         self._comm_ok_prev = True
+        self._recording_ok = True
         self._next_stats_t = cfg.scan.stats_interval_s
         self.alarms: tuple[str, ...] = ()
 
@@ -392,6 +393,7 @@ class ScanEngine:
             acid_valve_position=v("acid_valve_position"),
             base_valve_position=v("base_valve_position"),
             comm_ok=read.comm_ok,
+            recording_ok=self._recording_ok,
             setpoint_override=sp_override,
             operator=op,
         )
@@ -464,6 +466,7 @@ class ScanEngine:
             failure = self.recorder.poll_failure()
             if failure:
                 self.event(t, "recorder_failed", error=failure)
+                self._recording_ok = False  # from the next scan on: the `recording_failed` alarm, until restart
         if t >= self._next_stats_t:
             self._next_stats_t += self.cfg.scan.stats_interval_s
             stats = self.stats.summary()

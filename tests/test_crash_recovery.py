@@ -163,6 +163,9 @@ def test_disk_full_control_goes_on_the_failure_is_evented_and_reported(
     log = events(out.stdout)
     failed = [e for e in log if e.get("event") == "recorder_failed"]
     assert len(failed) == 1 and "File too large" in failed[0]["error"]
+    # ...and it is an alarm from the next scan on (the operator interface's alarm register shows it too).
+    raised = [e for e in log if e.get("event") == "alarm_raised" and e.get("alarm") == "recording_failed"]
+    assert len(raised) == 1 and raised[0]["t"] >= failed[0]["t"]
     shutdown = [e for e in log if e.get("event") == "shutdown"]
     assert len(shutdown) == 1 and shutdown[0]["scans"] == scans and shutdown[0]["safe_outputs_written"]
     # What reached the disk is a readable prefix of the scans; the rest is counted as dropped on exit.

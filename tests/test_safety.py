@@ -192,6 +192,14 @@ def test_input_alarms() -> None:
     assert o.cleared == ("bad_acid_flow", "comm_loss")
 
 
+def test_a_failed_log_is_an_alarm_that_never_trips_the_outputs() -> None:
+    s = make()
+    bad_log = SafetyInputs(comm_ok=True, ph=7.0, acid_flow_ok=True, base_flow_ok=True, recording_ok=False)
+    outs = run(s, bad_log, 50)
+    assert outs[0].raised == ("recording_failed",) and all(o.alarms == ("recording_failed",) for o in outs)
+    assert all(o.mode is Mode.AUTO and (o.acid_valve, o.base_valve) == REQ for o in outs)  # control goes on
+
+
 def _with_positions(acid: float, base: float) -> SafetyInputs:
     return SafetyInputs(True, 7.0, True, True, acid_valve_position=acid, base_valve_position=base)
 
