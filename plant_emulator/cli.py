@@ -62,6 +62,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         step_dt_s=args.step_dt if args.step_dt is not None else s.step_dt_s,
         scenarios=load_scenarios(config, Path(args.config) if args.config else None),
         unit_id=s.unit_id,
+        output_watchdog_s=s.output_watchdog_s,
     )
     server = EmulatorServer(
         device,

@@ -41,6 +41,13 @@ class ServerSettings(BaseModel):
     speed: float = Field(1.0, gt=0, le=1000, description="real-time mode: plant seconds per wall second")
     realtime_tick_s: float = Field(0.05, gt=0, le=1.0, description="real-time mode: plant update period")
     seed: int = Field(1, ge=0, description="seed of the plant's noise generator")
+    output_watchdog_s: float = Field(
+        0.0,
+        ge=0,
+        le=60.0,
+        description="close both valves when no valve command arrives for this long (plant time), like an I/O "
+        "coupler's fault state on loss of master; 0: off; clients may rewrite it (register output_watchdog)",
+    )
     scenarios: list[str] = Field(
         default_factory=list,
         description="scenario files, selectable by index over Modbus (relative to this file)",

@@ -170,6 +170,7 @@ STATUS_ACID_PUMP = 1 << 1
 STATUS_BASE_PUMP = 1 << 2
 STATUS_FAULT_ACTIVE = 1 << 3
 STATUS_SCENARIO = 1 << 4
+STATUS_WATCHDOG = 1 << 5
 
 DEFAULT_MAP: tuple[RegisterSpec, ...] = (
     _inp("ph", 0, F32, "pH", "AT220 pH meter on mixer tank VE220"),
@@ -186,7 +187,7 @@ DEFAULT_MAP: tuple[RegisterSpec, ...] = (
         18,
         U16,
         "bits",
-        "bit0 lockstep, bit1 acid pump on, bit2 base pump on, bit3 fault, bit4 scenario",
+        "bit0 lockstep, bit1 acid pump on, bit2 base pump on, bit3 fault, bit4 scenario, bit5 watchdog tripped",
     ),
     _inp("fault_bits", 19, U16, "bits", "active faults, one bit each (see plant_emulator.faults)"),
     _inp("true_ph", 20, F32, "pH", "diagnostic: noise-free pH of the tank (not an instrument)"),
@@ -226,6 +227,15 @@ DEFAULT_MAP: tuple[RegisterSpec, ...] = (
         64,
     ),
     _hold("clear_faults", 45, U16, "bool", "test control: write 1 to clear every fault (reads back 0)", 0, 1),
+    _hold(
+        "output_watchdog",
+        46,
+        U16,
+        "ms",
+        "output watchdog: both valves close when no valve command is written for this long (plant time); 0 off",
+        0,
+        60000,
+    ),
 )
 
 

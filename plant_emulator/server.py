@@ -32,6 +32,7 @@ from .registers import (
     STATUS_FAULT_ACTIVE,
     STATUS_LOCKSTEP,
     STATUS_SCENARIO,
+    STATUS_WATCHDOG,
     RegisterMap,
     RegisterSpec,
     Table,
@@ -78,9 +79,12 @@ class EmulatorDevice:
         step_dt_s: float,
         scenarios: Sequence[Scenario] = (),
         unit_id: int = 1,
+        output_watchdog_s: float = 0.0,
     ) -> None:
         if not 0.001 <= step_dt_s <= 60.0:
             raise ValueError(f"step_dt_s {step_dt_s} outside 0.001–60 s")
+        if not 0.0 <= output_watchdog_s <= 60.0:
+            raise ValueError(f"output_watchdog_s {output_watchdog_s} outside 0–60 s")
         self.plant = plant
         self.regmap = regmap
         self.lockstep = lockstep
@@ -90,6 +94,10 @@ class EmulatorDevice:
         self.counters = DeviceCounters()
         self._rejected_by_action = False
         self.scenario_active = False
+        # Output watchdog: plant time of the last valve-command write; tripped until the next one.
+        self.output_watchdog_s = round(output_watchdog_s * 1000) / 1000.0
+        self.watchdog_tripped = False
+        self._last_command_t = plant.time_s
         self.log = structlog.get_logger("plant_emulator.device")
         self._holding = regmap.encode_image(Table.HOLDING, self._initial_holding())
         self._input = regmap.encode_image(Table.INPUT, self._input_values(plant.snapshot()))
@@ -104,6 +112,7 @@ class EmulatorDevice:
             "step_dt": round(self.step_dt_s * 1000),
             "acid_feed_conc": self.plant.feed_concentration("acid"),
             "base_feed_conc": self.plant.feed_concentration("base"),
+            "output_watchdog": round(self.output_watchdog_s * 1000),
         }
         return values
 
@@ -113,6 +122,7 @@ class EmulatorDevice:
         status |= STATUS_BASE_PUMP if snap.base_pump_running else 0
         status |= STATUS_FAULT_ACTIVE if snap.fault_bits else 0
         status |= STATUS_SCENARIO if self.scenario_active else 0
+        status |= STATUS_WATCHDOG if self.watchdog_tripped else 0
         return {
             "ph": snap.ph,
             "acid_flow": snap.acid_flow_lpm,
@@ -144,7 +154,21 @@ class EmulatorDevice:
         for _ in range(steps):
             self.plant.step(dt_s)
             self.counters.steps += 1
+            self._check_watchdog()
         self.refresh_inputs()
+
+    def _check_watchdog(self) -> None:
+        """No valve command for ``output_watchdog_s`` of plant time: close both valves until the next command."""
+        wd = self.output_watchdog_s
+        if wd <= 0.0 or self.watchdog_tripped or self.plant.time_s - self._last_command_t < wd - 1e-9:
+            return
+        self.watchdog_tripped = True
+        for name in ("acid_valve_cmd", "base_valve_cmd"):
+            spec = self.regmap.by_name[name]
+            self._holding[spec.address : spec.address + spec.count] = spec.encode(0.0)
+        self.plant.command_valve("acid", 0.0)
+        self.plant.command_valve("base", 0.0)
+        self.log.warning("output_watchdog_tripped", silent_s=round(self.plant.time_s - self._last_command_t, 3))
 
     # -- pymodbus device -------------------------------------------------------------------------------------------
     def sim_device(self) -> SimDevice:
@@ -262,6 +286,14 @@ class EmulatorDevice:
 
     def _apply(self, new: dict[str, float]) -> None:
         plant = self.plant
+        if "acid_valve_cmd" in new or "base_valve_cmd" in new:
+            self._last_command_t = plant.time_s
+            if self.watchdog_tripped:
+                self.watchdog_tripped = False
+                self.log.info("output_watchdog_reset")
+        if "output_watchdog" in new:
+            self.output_watchdog_s = new["output_watchdog"] / 1000.0
+            self._last_command_t = plant.time_s
         for line in ("acid", "base"):
             if f"{line}_valve_cmd" in new:
                 plant.command_valve(line, new[f"{line}_valve_cmd"])

@@ -33,9 +33,16 @@ def make_emulator() -> Iterator[EmulatorFactory]:
         modbus: ModbusMapSettings | None = None,
         port: int = 0,
         speed: float = 1.0,
+        output_watchdog_s: float = 0.0,
     ) -> ThreadedEmulator:
         plant = Plant(params or PlantParams.default(), seed=seed)
-        device = EmulatorDevice(plant, RegisterMap.build(modbus), lockstep=lockstep, step_dt_s=step_dt_s)
+        device = EmulatorDevice(
+            plant,
+            RegisterMap.build(modbus),
+            lockstep=lockstep,
+            step_dt_s=step_dt_s,
+            output_watchdog_s=output_watchdog_s,
+        )
         emu = ThreadedEmulator(EmulatorServer(device, host="127.0.0.1", port=port, speed=speed))
         emu.start()
         started.append(emu)

@@ -18,7 +18,15 @@ import pytest
 from pymodbus.client import ModbusTcpClient
 from pymodbus.constants import ExcCodes
 
-from plant_emulator.registers import DEFAULT_MAP, DType, ModbusMapSettings, RegisterMap, Table, TagEncoding
+from plant_emulator.registers import (
+    DEFAULT_MAP,
+    STATUS_WATCHDOG,
+    DType,
+    ModbusMapSettings,
+    RegisterMap,
+    Table,
+    TagEncoding,
+)
 
 from .conftest import ROOT, EmulatorFactory
 
@@ -149,6 +157,71 @@ def test_step_register_semantics(make_emulator: EmulatorFactory) -> None:
         c.close()
 
 
+def read_holding(c: ModbusTcpClient, regmap: RegisterMap, *names: str) -> dict[str, float]:
+    out = {}
+    for name in names:
+        spec = regmap.by_name[name]
+        rr = c.read_holding_registers(spec.address, count=spec.count, device_id=1)
+        assert not rr.isError(), rr
+        out[name] = spec.decode(rr.registers)
+    return out
+
+
+def test_output_watchdog_closes_the_valves_when_commands_stop_lockstep(make_emulator: EmulatorFactory) -> None:
+    """Plant time since the last valve-command write ≥ output_watchdog: both valves close until the next command."""
+    emu = make_emulator(lockstep=True, step_dt_s=0.1)
+    dev, regmap = emu.server.device, emu.server.device.regmap
+    c = client(emu.port)
+    try:
+        assert not write(c, regmap, output_watchdog=1000).isError()  # 1 s; 0 (the default) is off
+        assert not write(c, regmap, acid_valve_cmd=40.0, base_valve_cmd=60.0).isError()
+        for k in range(1, 31):  # a master that writes its commands with every step never trips it (3 s)
+            assert not write(c, regmap, acid_valve_cmd=40.0, base_valve_cmd=60.0, step=k).isError()
+        assert not int(read_inputs(c, regmap)["status"]) & STATUS_WATCHDOG
+        assert not write(c, regmap, step=38).isError()  # last command at 2.9 s, now 3.8 s: still holding
+        assert read_holding(c, regmap, "acid_valve_cmd", "base_valve_cmd") == {
+            "acid_valve_cmd": 40.0,
+            "base_valve_cmd": 60.0,
+        }
+        assert not write(c, regmap, step=39).isError()  # 1.0 s without a command: tripped
+        assert read_holding(c, regmap, "acid_valve_cmd", "base_valve_cmd") == {
+            "acid_valve_cmd": 0.0,
+            "base_valve_cmd": 0.0,
+        }
+        assert int(read_inputs(c, regmap)["status"]) & STATUS_WATCHDOG
+        assert (dev.plant.valve_command("acid"), dev.plant.valve_command("base")) == (0.0, 0.0)
+        assert not write(c, regmap, step=60).isError()  # stays closed
+        assert dev.plant.valve_command("base") == 0.0
+        assert not write(c, regmap, acid_valve_cmd=30.0, base_valve_cmd=35.0).isError()  # the master is back
+        assert not int(read_inputs(c, regmap)["status"]) & STATUS_WATCHDOG
+        assert (dev.plant.valve_command("acid"), dev.plant.valve_command("base")) == (30.0, 35.0)
+    finally:
+        c.close()
+
+
+def test_output_watchdog_in_real_time_after_the_master_vanishes(make_emulator: EmulatorFactory) -> None:
+    """The master writes, then its connection is gone without a word (kill -9): the valves close on their own."""
+    emu = make_emulator(lockstep=False, output_watchdog_s=0.5)
+    regmap = emu.server.device.regmap
+    c = client(emu.port)
+    assert not write(c, regmap, acid_valve_cmd=40.0, base_valve_cmd=60.0).isError()
+    written = time.monotonic()
+    c.close()
+    c = client(emu.port)  # an observer, not a master: reads do not feed the watchdog
+    try:
+        deadline = written + 10.0
+        while not int(read_inputs(c, regmap)["status"]) & STATUS_WATCHDOG:
+            assert time.monotonic() < deadline, "watchdog never tripped"
+            time.sleep(0.05)
+        assert time.monotonic() - written >= 0.45
+        assert read_holding(c, regmap, "acid_valve_cmd", "base_valve_cmd") == {
+            "acid_valve_cmd": 0.0,
+            "base_valve_cmd": 0.0,
+        }
+    finally:
+        c.close()
+
+
 def test_rejected_writes_change_nothing_and_server_keeps_answering(make_emulator: EmulatorFactory) -> None:
     emu = make_emulator(lockstep=False)
     regmap = emu.server.device.regmap
@@ -255,6 +328,8 @@ def test_serve_cli_lockstep_and_sigterm(tmp_path: Path) -> None:
             "0",
             "--port-file",
             str(port_file),
+            "--set",
+            "server.output_watchdog_s=0.5",
         ],
         cwd=ROOT,
         stdout=subprocess.PIPE,
@@ -272,6 +347,7 @@ def test_serve_cli_lockstep_and_sigterm(tmp_path: Path) -> None:
             assert not c.write_register(4, 10, device_id=1).isError()
             rr = c.read_input_registers(16, count=2, device_id=1)
             assert RegisterMap.build().by_name["step_count"].decode(rr.registers) == 10
+            assert c.read_holding_registers(46, count=1, device_id=1).registers == [500]  # --set reached the device
         finally:
             c.close()
     finally:
