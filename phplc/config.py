@@ -390,6 +390,11 @@ class SafetyConfig(Model):
 class RecordConfig(Model):
     directory: str = "logs"
     enabled: bool = True
+    required: bool = Field(
+        False,
+        description="refuse to start when the first log file cannot be written (full or read-only disk); false: "
+        "start without a log, alarmed. A failure during a run never stops control: it raises recording_failed",
+    )
     flush_interval_s: float = Field(1.0, gt=0, le=60)
     rotate_mb: float = Field(256.0, gt=0)
     rotate_hours: float = Field(1.0, gt=0)

@@ -38,9 +38,9 @@ class ControllerInputs:
     acid_valve_position: float = NAN
     base_valve_position: float = NAN
     comm_ok: bool = True
-    recording_ok: bool = True  # the scan log still writes (the engine clears it on a recorder failure)
     setpoint_override: float | None = None
     operator: OperatorRequest | None = None
+    recording_ok: bool = True  # the scan log still writes (the engine clears it on a recorder failure)
 
 
 @dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct

@@ -84,6 +84,9 @@ class Service:
             clock = RealtimeClock(cfg.scan.period_s)
         if cfg.record.enabled:
             self.recorder = self._open_recorder()
+            failure = self.recorder.failed
+            if failure and cfg.record.required:
+                raise OSError(f"record.required: the scan log cannot be written in {self.log_dir}: {failure}")
         self.engine = ScanEngine(cfg, self.io, clock, recorder=self.recorder)
         self.engine.listeners.append(ScanNotifier(self.notifier, self.engine.first_good_scan))
         self.engine.event(

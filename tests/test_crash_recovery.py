@@ -179,6 +179,28 @@ def test_disk_full_control_goes_on_the_failure_is_evented_and_reported(
     assert dropped >= scans - len(logged)
 
 
+def test_a_required_log_that_cannot_be_written_refuses_to_start(
+    lockstep_emulator: EmulatorProcess, tmp_path: Path
+) -> None:
+    """record.required: a full disk at start is a refusal (exit 2, the reason on stderr), not a run without a log."""
+    config = write_config(tmp_path, lockstep_emulator.port, **{"[record]\n": "[record]\nrequired = true\n"})
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    steps_before = device_values(lockstep_emulator.port, "step_count")["step_count"]
+    out = subprocess.run(
+        phplc(config, logs, "--duration", "5"),
+        cwd=ROOT,
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        preexec_fn=limit_file_size(0),
+    )
+    assert out.returncode == 2
+    assert "record.required" in out.stderr and "File too large" in out.stderr
+    assert device_values(lockstep_emulator.port, "step_count")["step_count"] == steps_before  # never scanned
+
+
 def test_unusable_log_directory_refuses_to_start_with_the_reason(
     lockstep_emulator: EmulatorProcess, tmp_path: Path
 ) -> None:
