@@ -279,9 +279,10 @@ class HybridConfig(Model):
         7.0,
         ge=0,
         le=14,
-        description="the trim's gain follows the titration curve's slope, but never beyond its slope at this pH "
-        "(None: no cap): far from neutral pH says little about the share, and a bias learned there at full "
-        "speed is too coarse by orders of magnitude for neutral, where it is carried after a setpoint change",
+        description="at setpoints where the titration curve is flatter than at this pH the trim's gain is scaled "
+        "down by the ratio of the slopes (None: never): there pH says little about the share, and a bias learned at "
+        "full speed is too coarse by orders of magnitude for neutral, where it is carried after a setpoint change; "
+        "near this pH the trim keeps its full speed, so a load change is still removed from far off",
     )
     trim_hold_flow_error: float = Field(
         0.05,

@@ -167,8 +167,9 @@ class ShareLoop:
     share = base + trim + (K·(x_sp − x) + x_sp)/E, with x = excess_base(pH, α̂), E = excess base per unit share;
     d(trim)/dt = trim_rate·(u/100)·g, u the fuzzy output on the pH error e and g the titration curve's secant
     slope between pH and setpoint, (x_sp − x)/(E·e) — the local slope at the setpoint when e → 0. The secant
-    makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape; it is capped at
-    the slope at ``trim_slope_ph``, because a share bias learned where the curve is flat is too coarse for neutral.
+    makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape. At setpoints where
+    the curve is flatter than at ``trim_slope_ph`` the gain is scaled down by the ratio of the two slopes: a share
+    bias learned there is too coarse for neutral, where it would be carried after the next setpoint change.
     """
 
     __slots__ = ("_armed", "_cache", "_cache_key", "_setpoint", "cfg", "trim")
@@ -178,22 +179,22 @@ class ShareLoop:
         self.trim = 0.0
         self._armed = False  # the error has been inside trim_band since start-up / the last setpoint change
         self._setpoint = NAN
-        # (x_sp, slope cap) for the last (setpoint, E, sulfate): they change only with those, not every scan.
+        # (x_sp, gain factor) for the last (setpoint, E, sulfate): they change only with those, not every scan.
         self._cache_key = (NAN, NAN, NAN)
-        self._cache = (NAN, math.inf)
+        self._cache = (NAN, 1.0)
 
     def _setpoint_terms(self, setpoint: float, excess_per_share: float, sulfate: float) -> tuple[float, float]:
+        """(x_sp, the trim's gain factor) for this setpoint; see ``HybridConfig.trim_slope_ph``."""
         key = (setpoint, excess_per_share, sulfate)
         if key != self._cache_key:
             cfg = self.cfg
             k1, k2 = cfg.sulfate_k1, cfg.sulfate_k2
             x_sp = excess_base(setpoint, sulfate, k1, k2)
-            cap = (
-                math.inf
-                if cfg.trim_slope_ph is None
-                else titration_slope(cfg.trim_slope_ph, excess_per_share, sulfate, k1, k2)
-            )
-            self._cache_key, self._cache = key, (x_sp, cap)
+            factor = 1.0
+            if cfg.trim_slope_ph is not None:
+                steep = titration_slope(cfg.trim_slope_ph, excess_per_share, sulfate, k1, k2)
+                factor = min(1.0, steep / titration_slope(setpoint, excess_per_share, sulfate, k1, k2))
+            self._cache_key, self._cache = key, (x_sp, factor)
         return self._cache
 
     def step(
@@ -217,7 +218,7 @@ class ShareLoop:
         # The characterizer lives on the aqueous pH scale; a garbled but finite reading must not overflow 10**pH.
         ph = min(max(ph, 0.0), 14.0)
         k1, k2 = cfg.sulfate_k1, cfg.sulfate_k2
-        x_sp, g_cap = self._setpoint_terms(setpoint, excess_per_share, sulfate)
+        x_sp, g_factor = self._setpoint_terms(setpoint, excess_per_share, sulfate)
         x = excess_base(ph, sulfate, k1, k2)
         p = (cfg.proportional_gain * (x_sp - x) + x_sp) / excess_per_share
         e = setpoint - ph
@@ -226,7 +227,7 @@ class ShareLoop:
             if abs(e) > 1e-06
             else titration_slope(setpoint, excess_per_share, sulfate, k1, k2)
         )
-        g = min(g, g_cap)
+        g *= g_factor
         if setpoint != self._setpoint:
             self._setpoint = setpoint
             self._armed = False
