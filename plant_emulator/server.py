@@ -148,6 +148,11 @@ class EmulatorDevice:
         spec = self.regmap.by_name[name]
         return spec.decode(self._holding[spec.address : spec.address + spec.count])
 
+    def _set_holding(self, name: str, value: float) -> None:
+        """Change what a holding register reads back (the device's own decision, not a client's write)."""
+        spec = self.regmap.by_name[name]
+        self._holding[spec.address : spec.address + spec.count] = spec.encode(value)
+
     # -- time ------------------------------------------------------------------------------------------------------
     def advance(self, dt_s: float, steps: int = 1) -> None:
         """Advance the plant ``steps`` times by ``dt_s`` and refresh the input image once."""
@@ -164,8 +169,7 @@ class EmulatorDevice:
             return
         self.watchdog_tripped = True
         for name in ("acid_valve_cmd", "base_valve_cmd"):
-            spec = self.regmap.by_name[name]
-            self._holding[spec.address : spec.address + spec.count] = spec.encode(0.0)
+            self._set_holding(name, 0.0)
         self.plant.command_valve("acid", 0.0)
         self.plant.command_valve("base", 0.0)
         self.log.warning("output_watchdog_tripped", silent_s=round(self.plant.time_s - self._last_command_t, 3))
@@ -316,11 +320,9 @@ class EmulatorDevice:
             plant.clear_faults()
             for sensor in FAULTABLE_SENSORS:
                 for suffix in ("mode", "value"):
-                    spec = self.regmap.by_name[f"{sensor}_fault_{suffix}"]
-                    self._holding[spec.address : spec.address + spec.count] = spec.encode(0)
+                    self._set_holding(f"{sensor}_fault_{suffix}", 0)
             for name in ("acid_valve_stuck", "base_valve_stuck", "acid_pump_trip", "base_pump_trip"):
-                spec = self.regmap.by_name[name]
-                self._holding[spec.address : spec.address + spec.count] = spec.encode(0)
+                self._set_holding(name, 0)
         self.refresh_inputs()
 
 

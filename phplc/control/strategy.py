@@ -78,13 +78,6 @@ def make_compensator(cfg: ValveCompensation, initial: float) -> BacklashCompensa
     return BacklashCompensator(cfg.backlash_pct, min_reversal=cfg.min_reversal_pct, initial=initial)
 
 
-def bisulfate_buffer(ph: float, sulfate: float, k1: float, k2: float) -> float:
-    """[HSO4⁻] + 2·[H2SO4] (mol/L) at ``ph`` in a solution of total sulfate ``sulfate``: the acid that sulfate holds
-    back from the free [H⁺], which a strong acid–base characterizer would miss."""
-    h = 10.0 ** (-ph)
-    return float(sulfate * (k1 * h + 2.0 * h * h) / (h * h + k1 * h + k1 * k2))
-
-
 def excess_base(ph: float, sulfate: float = 0.0, k1: float = 1e3, k2: float = 0.012) -> float:
     """The titration characterizer: excess strong base β − 2α (mol/L) of a sulfate solution at ``ph``.
 
@@ -94,8 +87,11 @@ def excess_base(ph: float, sulfate: float = 0.0, k1: float = 1e3, k2: float = 0.
     is the strong acid–strong base curve, which below pH 6 sees only ~40 % of the acid and puts sulfate's
     equivalence point at pH 7.25 instead of 7.
     """
-    x = 10.0 ** (ph - 14.0) - 10.0 ** (-ph)
-    return float(x - bisulfate_buffer(ph, sulfate, k1, k2)) if sulfate > 0.0 else float(x)
+    h = 10.0 ** (-ph)
+    x = 10.0 ** (ph - 14.0) - h
+    if sulfate > 0.0:  # the acid sulfate holds back from the free [H⁺]: [HSO4⁻] + 2·[H2SO4]
+        x -= sulfate * (k1 * h + 2.0 * h * h) / (h * h + k1 * h + k1 * k2)
+    return float(x)
 
 
 def titration_slope(
@@ -179,22 +175,23 @@ class ShareLoop:
         self.trim = 0.0
         self._armed = False  # the error has been inside trim_band since start-up / the last setpoint change
         self._setpoint = NAN
-        # (x_sp, gain factor) for the last (setpoint, E, sulfate): they change only with those, not every scan.
+        # (x_sp, slope at the setpoint, gain factor) for the last (setpoint, E, sulfate): they change only with
+        # those, not every scan.
         self._cache_key = (NAN, NAN, NAN)
-        self._cache = (NAN, 1.0)
+        self._cache = (NAN, NAN, 1.0)
 
-    def _setpoint_terms(self, setpoint: float, excess_per_share: float, sulfate: float) -> tuple[float, float]:
-        """(x_sp, the trim's gain factor) for this setpoint; see ``HybridConfig.trim_slope_ph``."""
+    def _setpoint_terms(self, setpoint: float, excess_per_share: float, sulfate: float) -> tuple[float, float, float]:
+        """(x_sp, the titration slope at the setpoint, the trim's gain factor); see ``HybridConfig.trim_slope_ph``."""
         key = (setpoint, excess_per_share, sulfate)
         if key != self._cache_key:
             cfg = self.cfg
             k1, k2 = cfg.sulfate_k1, cfg.sulfate_k2
             x_sp = excess_base(setpoint, sulfate, k1, k2)
+            slope = titration_slope(setpoint, excess_per_share, sulfate, k1, k2)
             factor = 1.0
             if cfg.trim_slope_ph is not None:
-                steep = titration_slope(cfg.trim_slope_ph, excess_per_share, sulfate, k1, k2)
-                factor = min(1.0, steep / titration_slope(setpoint, excess_per_share, sulfate, k1, k2))
-            self._cache_key, self._cache = key, (x_sp, factor)
+                factor = min(1.0, titration_slope(cfg.trim_slope_ph, excess_per_share, sulfate, k1, k2) / slope)
+            self._cache_key, self._cache = key, (x_sp, slope, factor)
         return self._cache
 
     def step(
@@ -218,16 +215,11 @@ class ShareLoop:
         # The characterizer lives on the aqueous pH scale; a garbled but finite reading must not overflow 10**pH.
         ph = min(max(ph, 0.0), 14.0)
         k1, k2 = cfg.sulfate_k1, cfg.sulfate_k2
-        x_sp, g_factor = self._setpoint_terms(setpoint, excess_per_share, sulfate)
+        x_sp, slope_sp, g_factor = self._setpoint_terms(setpoint, excess_per_share, sulfate)
         x = excess_base(ph, sulfate, k1, k2)
         p = (cfg.proportional_gain * (x_sp - x) + x_sp) / excess_per_share
         e = setpoint - ph
-        g = (
-            (x_sp - x) / (excess_per_share * e)
-            if abs(e) > 1e-06
-            else titration_slope(setpoint, excess_per_share, sulfate, k1, k2)
-        )
-        g *= g_factor
+        g = ((x_sp - x) / (excess_per_share * e) if abs(e) > 1e-06 else slope_sp) * g_factor
         if setpoint != self._setpoint:
             self._setpoint = setpoint
             self._armed = False
