@@ -15,7 +15,25 @@ kept from chattering on noise. One ``step`` per scan; no clock, no I/O.
 
 from __future__ import annotations
 
-__all__ = ["BacklashCompensator"]
+from dataclasses import dataclass
+
+__all__ = ["BacklashCompensator", "ValveCompensationParams", "ValvesParams", "make_compensator"]
+
+
+@dataclass(frozen=True, slots=True)
+class ValveCompensationParams:
+    """One valve's play (``phplc.config.ValveCompensation.to_params`` builds it; the fields are documented there)."""
+
+    backlash_pct: float
+    min_reversal_pct: float
+
+
+@dataclass(frozen=True, slots=True)
+class ValvesParams:
+    """CV200 (acid) and CV210 (base)."""
+
+    acid: ValveCompensationParams
+    base: ValveCompensationParams
 
 
 class BacklashCompensator:
@@ -69,3 +87,7 @@ class BacklashCompensator:
             self._direction = -1.0
         self._last = written - 0.5 * self.width * self._direction
         return self._last
+
+
+def make_compensator(p: ValveCompensationParams, initial: float) -> BacklashCompensator:
+    return BacklashCompensator(p.backlash_pct, min_reversal=p.min_reversal_pct, initial=initial)

@@ -31,6 +31,7 @@ __all__ = [
     "PAPER_RULES",
     "FuzzyBlock",
     "FuzzyOutput",
+    "FuzzyParams",
     "FuzzyRule",
     "FuzzyTable",
     "FuzzyVariable",
@@ -427,6 +428,17 @@ class FuzzyBlock:
     def step(self, error: float) -> FuzzyOutput:
         """Output for ``error = setpoint − pH``; ``ValueError`` if not finite (quality is upstream)."""
         return FuzzyOutput(self.table(error))
+
+
+@dataclass(frozen=True, slots=True)
+class FuzzyParams:
+    """The configured controller and its table's resolution (``phplc.config.FuzzyConfig.to_params``)."""
+
+    controller: MamdaniSISO
+    table_points: int
+
+    def block(self) -> FuzzyBlock:
+        return FuzzyBlock.from_controller(self.controller, self.table_points)
 
 
 def _tri(name: str, a: float, b: float, c: float) -> MembershipFunction:

@@ -1,6 +1,6 @@
 """Inner loops: how the pH loop's flow setpoints become valve commands. Pure function blocks, one call per scan.
 
-Three structures, chosen once from the config (``flow_loops.structure``):
+Three structures, chosen once from the config (``flow_loops.structure``, by ``make_inner``):
 
 - ``pid`` — the paper's cascade: a PID flow loop per stream closes on its flow meter (Ziegler–Nichols, §5). It
   makes the true flow follow the meter within the loop's bandwidth, noise included: right when the meters are
@@ -17,11 +17,39 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol
 
-from .pid import Pid, PidOutput
+from .pid import Pid, PidOutput, PidParams, make_pid
 
-__all__ = ["CascadeInner", "DirectInner", "InnerLoop", "InnerOutput", "LeadLag", "TrimInner", "ValveFeedforward"]
+__all__ = [
+    "CascadeInner",
+    "DirectInner",
+    "FlowLoopsParams",
+    "InnerLoop",
+    "InnerOutput",
+    "InnerStructure",
+    "LeadLag",
+    "TrimInner",
+    "ValveFeedforward",
+    "make_inner",
+]
+
+InnerStructure = Literal["pid", "trim", "direct"]
+
+
+@dataclass(frozen=True, slots=True)
+class FlowLoopsParams:
+    """The inner loops' settings (``phplc.config.FlowLoopsConfig.to_params``; each field is documented there)."""
+
+    structure: InnerStructure
+    trim_ti_s: float
+    trim_span_pct: float
+    valve_lead_s: float
+    valve_lead_lag_s: float
+    acid: PidParams
+    base: PidParams
+    acid_range: float
+    base_range: float
 
 
 @dataclass(slots=True)  # built every scan: a frozen dataclass costs 5× more to construct
@@ -193,3 +221,24 @@ class DirectInner:
     def step(self, acid_sp: float, base_sp: float, acid_flow: float, base_flow: float, dt: float) -> InnerOutput:
         self._valves = self.ff.valves(acid_sp, base_sp)
         return InnerOutput(self._valves[0], self._valves[1], None, None, False)
+
+
+def make_inner(p: FlowLoopsParams, ff: ValveFeedforward, acid_valve: float, base_valve: float) -> InnerLoop:
+    """The structure ``p.structure`` names, starting from these valve commands."""
+    if p.structure == "direct":
+        inner: InnerLoop = DirectInner(ff)
+    elif p.structure == "trim":
+        span = p.trim_span_pct
+        trims = [
+            Pid(0.0, 1.0 / p.trim_ti_s, 0.0, output_limits=(-span, span), tracking_time=p.trim_ti_s) for _ in range(2)
+        ]
+        leads = tuple(LeadLag(p.valve_lead_s, p.valve_lead_lag_s) for _ in range(2))
+        inner = TrimInner(ff, trims[0], trims[1], p.acid_range, p.base_range, (leads[0], leads[1]))
+    else:
+        acid = make_pid(p.acid, acid_valve)
+        base = make_pid(p.base, base_valve)
+        for pid in (acid, base):
+            pid.track(pid.last_output)  # the first scan starts bumplessly from the initial outputs
+        inner = CascadeInner(acid, base, p.acid_range, p.base_range)
+    inner.track(acid_valve, base_valve)
+    return inner

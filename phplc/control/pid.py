@@ -26,7 +26,9 @@ __all__ = [
     "PidGains",
     "PidMode",
     "PidOutput",
+    "PidParams",
     "PidState",
+    "make_pid",
     "tyreus_luyben",
     "ziegler_nichols",
 ]
@@ -373,3 +375,35 @@ class Pid:
         self._d_in = w
         self._last_output = out
         return PidOutput(out, p, integral, d, saturated)
+
+
+@dataclass(frozen=True, slots=True)
+class PidParams:
+    """A configured PID (``phplc.config.PidConfig.to_params`` builds it; each field is documented there)."""
+
+    kp: float
+    ki: float
+    kd: float
+    derivative_filter_n: float
+    tracking_time_s: float | None
+    setpoint_weight_p: float
+    setpoint_weight_d: float
+    out_min: float
+    out_max: float
+    rate_limit_per_s: float | None
+
+
+def make_pid(p: PidParams, initial_output: float = 0.0) -> Pid:
+    """The block ``p`` describes, starting from ``initial_output``."""
+    return Pid(
+        p.kp,
+        p.ki,
+        p.kd,
+        setpoint_weight=p.setpoint_weight_p,
+        derivative_setpoint_weight=p.setpoint_weight_d,
+        filter_n=p.derivative_filter_n,
+        tracking_time=p.tracking_time_s,
+        output_limits=(p.out_min, p.out_max),
+        rate_limit=p.rate_limit_per_s,
+        initial_output=initial_output,
+    )
