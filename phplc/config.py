@@ -17,32 +17,43 @@ import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from plant_emulator.errors import ConfigError as ConfigError
 from plant_emulator.errors import read_toml
 
+from .control.backlash import ValveCompensationParams, ValvesParams
 from .control.fuzzy import (
     PAPER_INPUT,
     PAPER_OUTPUT,
     PAPER_RULES,
+    FuzzyParams,
     FuzzyRule,
     FuzzyVariable,
     MamdaniSISO,
     MembershipFunction,
 )
+from .control.inner import FlowLoopsParams, InnerStructure
+from .control.pid import PidParams
 from .control.safety import SafetyParams
 from .control.setpoint import SetpointParams
 from .control.setpoint import SetpointStep as SetpointStepParams
 from .control.setpoint import SquareWave as SquareWaveParams
 from .control.signals import INPUT_ROLES, OUTPUT_ROLES, REQUIRED_ROLES
+from .control.strategy import (
+    OUTER_LOOPS,
+    ConductivityCellParams,
+    FeedforwardParams,
+    HybridParams,
+    StrategyParams,
+)
 
 DType = Literal["int16", "uint16", "int32", "uint32", "float32"]
 WordOrder = Literal["big", "little"]
 TableName = Literal["input", "holding"]
-StrategyKind = Literal["hybrid", "fuzzy", "pid"]
+StrategyKind = Literal["hybrid", "fuzzy", "pid"]  # the keys of control.strategy.OUTER_LOOPS (checked below)
 ClockKind = Literal["realtime", "lockstep"]
 
 
@@ -185,6 +196,9 @@ class FuzzyConfig(Model):
     rules: list[tuple[str, str]] = Field(default_factory=lambda: [(r.if_set, r.then_set) for r in PAPER_RULES])
     table_points: int = Field(2001, ge=11, le=200001, description="points of the precomputed lookup table")
 
+    def to_params(self) -> FuzzyParams:
+        return FuzzyParams(self.build(), self.table_points)
+
     def build(self) -> MamdaniSISO:
         def var(name: str, c: FuzzyVariableConfig) -> FuzzyVariable:
             sets = tuple(MembershipFunction(m.name, m.kind, tuple(m.params)) for m in c.sets)
@@ -219,6 +233,9 @@ class PidConfig(Model):
     out_max: float = 100.0
     rate_limit_per_s: float | None = Field(None, gt=0, description="output rate limit, units/s")
 
+    def to_params(self) -> PidParams:
+        return PidParams(**self.model_dump())
+
     @model_validator(mode="after")
     def _limits(self) -> PidConfig:
         if self.out_min >= self.out_max:
@@ -229,7 +246,7 @@ class PidConfig(Model):
 class FlowLoopsConfig(Model):
     """The inner loops (CV200/FT200 acid, CV210/FT210 base); PV and SP in % of the flow range."""
 
-    structure: Literal["pid", "trim", "direct"] = Field(
+    structure: InnerStructure = Field(
         "pid",
         description="pid: the paper's PID flow loops; trim: valves from the flow setpoints through the valve "
         "characteristic plus a slow integral flow trim; direct: the characteristic alone (phplc/control/inner.py)",
@@ -256,6 +273,9 @@ class FlowLoopsConfig(Model):
     acid_range: float = Field(1.0, gt=0, description="flow that is 100 % for the acid loop (tag units)")
     base_range: float = Field(1.0, gt=0, description="flow that is 100 % for the base loop (tag units)")
 
+    def to_params(self) -> FlowLoopsParams:
+        return FlowLoopsParams(**{**self.model_dump(), "acid": self.acid.to_params(), "base": self.base.to_params()})
+
 
 class ValveCompensation(Model):
     """What the controller knows about one control valve's play (see phplc/control/backlash.py)."""
@@ -271,12 +291,18 @@ class ValveCompensation(Model):
         0.0, ge=0, description="reversals of the command smaller than this are left to the play (anti-chatter)"
     )
 
+    def to_params(self) -> ValveCompensationParams:
+        return ValveCompensationParams(**self.model_dump())
+
 
 class ValvesConfig(Model):
     """CV200 (acid) and CV210 (base): backlash compensation applied to every strategy's valve commands."""
 
     acid: ValveCompensation = ValveCompensation()
     base: ValveCompensation = ValveCompensation()
+
+    def to_params(self) -> ValvesParams:
+        return ValvesParams(self.acid.to_params(), self.base.to_params())
 
 
 class HybridConfig(Model):
@@ -355,6 +381,9 @@ class HybridConfig(Model):
     )
     valve_open_base_pct_per_flow: float = Field(100.0, gt=0, description="fuzzy strategy: same for base")
 
+    def to_params(self) -> HybridParams:
+        return HybridParams(**self.model_dump())
+
     @model_validator(mode="after")
     def _shares(self) -> HybridConfig:
         if not self.share_min < self.initial_base_share < self.share_max:
@@ -368,6 +397,9 @@ class ConductivityCell(Model):
     lambda0: float = Field(gt=0, description="limiting molar conductivity, S·cm²/mol (= mS/cm per mol/L)")
     kohlrausch_k: float = Field(0.0, ge=0, description="Kohlrausch coefficient, S·cm²/mol per sqrt(mol/L)")
 
+    def to_params(self) -> ConductivityCellParams:
+        return ConductivityCellParams(**self.model_dump())
+
 
 class FeedforwardConfig(Model):
     """Preset the base share at the stoichiometric ratio from measured feed concentrations; fuzzy trims it."""
@@ -380,6 +412,9 @@ class FeedforwardConfig(Model):
     filter_s: float = Field(
         20.0, gt=0, description="low-pass time constant of the concentration estimates (filters the cells' noise)"
     )
+
+    def to_params(self) -> FeedforwardParams:
+        return FeedforwardParams(self.enabled, self.acid_cell.to_params(), self.base_cell.to_params(), self.filter_s)
 
 
 class PhPidConfig(PidConfig):
@@ -397,6 +432,10 @@ class StrategyConfig(Model):
     hybrid: HybridConfig = HybridConfig()
     ph_pid: PhPidConfig = PhPidConfig()
     feedforward: FeedforwardConfig = FeedforwardConfig()
+
+
+if set(get_args(StrategyKind)) != set(OUTER_LOOPS):  # pragma: no cover - a programming error, caught at import
+    raise TypeError("phplc.config.StrategyKind is out of step with phplc.control.strategy.OUTER_LOOPS")
 
 
 class SetpointStep(Model):
@@ -568,6 +607,19 @@ class Config(Model):
         if problems:
             raise ValueError("; ".join(problems))
         return self
+
+    def strategy_params(self) -> StrategyParams:
+        """What ``control.strategy.Strategy`` is built from: the strategy section and the blocks it wires."""
+        st = self.strategy
+        return StrategyParams(
+            kind=st.kind,
+            hybrid=st.hybrid.to_params(),
+            ph_pid=st.ph_pid.to_params(),
+            feedforward=st.feedforward.to_params(),
+            fuzzy=self.fuzzy.to_params(),
+            flow_loops=self.flow_loops.to_params(),
+            valves=self.valves.to_params(),
+        )
 
     def tag(self, name: str) -> Tag:
         for t in self.tags:

@@ -120,7 +120,7 @@ def test_the_strategy_writes_compensated_commands_and_records_the_loops_own() ->
     data = load_config(PILOT_IDEAL_TOML).model_dump(mode="json")  # no anti-chatter threshold: every move compensated
     assert data["valves"]["acid"]["backlash_pct"] == PLAY  # the shipped emulator config compensates
     data["valves"]["acid"]["backlash_pct"] = 4.0
-    s = Strategy(parse_config(data, "t"))
+    s = Strategy(parse_config(data, "t").strategy_params())
     x = ProcessInputs(ph=7.0, acid_flow=0.10, base_flow=0.6)  # acid below its setpoint (0.25), base above (0.5)
     first = s.step(x, 7.0, 0.1)
     assert first.acid_pid is not None and first.acid_valve == first.acid_pid.output  # start: bumpless, no move yet

@@ -104,37 +104,37 @@ def test_buffered_characterizer_is_the_emulators_chemistry() -> None:
 
 
 def test_bumpless_start_continues_from_the_plant_as_it_is() -> None:
-    strategy = Strategy(config())
+    strategy = Strategy(config().strategy_params())
     x = ProcessInputs(7.0, 0.2474, 0.5026, acid_valve_position=24.74, base_valve_position=50.26)
     out = strategy.step(x, 7.0, 0.1)
     assert out.base_share == pytest.approx(0.5026 / 0.75, rel=1e-12)  # the measured share, not initial_base_share
     assert (out.acid_valve, out.base_valve) == pytest.approx((24.74, 50.26), abs=0.05)
     # Without the option (the paper's controller, and logs recorded before it): from the configured operating point.
-    old = Strategy(config(PILOT_IDEAL_TOML)).step(x, 7.0, 0.1)
+    old = Strategy(config(PILOT_IDEAL_TOML).strategy_params()).step(x, 7.0, 0.1)
     assert old.base_share == pytest.approx(2.0 / 3.0, abs=1e-3)
 
 
 def test_the_trim_arms_only_once_the_error_has_settled() -> None:
     cfg = config(strategy={"hybrid": {"trim_arm_s": 30.0}})
-    strategy = Strategy(cfg)
+    strategy = Strategy(cfg.strategy_params())
     x = ProcessInputs(7.5, 0.25, 0.5, acid_valve_position=25.0, base_valve_position=50.0)
     for _ in range(250):  # 25 s inside the band: not yet armed, the trim holds
         strategy.step(x, 7.0, 0.1)
-    before = strategy.loop.trim
-    assert not strategy.loop._armed
+    before = strategy.outer.loop.trim
+    assert not strategy.outer.loop._armed
     for _ in range(100):
         strategy.step(x, 7.0, 0.1)
-    assert strategy.loop._armed and strategy.loop.trim < before  # pH high: the trim takes base away
+    assert strategy.outer.loop._armed and strategy.outer.loop.trim < before  # pH high: the trim takes base away
     # Passing through the band on the way (an excursion) does not arm it.
-    fresh = Strategy(cfg)
+    fresh = Strategy(cfg.strategy_params())
     for ph in [9.0] * 50 + [7.5] * 50 + [9.0] * 50:
         fresh.step(ProcessInputs(ph, 0.25, 0.5, acid_valve_position=25.0, base_valve_position=50.0), 7.0, 0.1)
-    assert not fresh.loop._armed
+    assert not fresh.outer.loop._armed
 
 
 @pytest.mark.parametrize("structure", ["pid", "trim"])
 def test_the_flow_structures_hand_back_bumplessly_after_an_override(structure: str) -> None:
-    strategy = Strategy(config(flow_loops={"structure": structure}))
+    strategy = Strategy(config(flow_loops={"structure": structure}).strategy_params())
     x = ProcessInputs(7.0, 0.25, 0.5, acid_valve_position=25.0, base_valve_position=50.0)
     strategy.step(x, 7.0, 0.1)
     out = strategy.step(x, 7.0, 0.1, applied=(0.0, 0.0))  # safety wrote the safe positions
@@ -143,7 +143,7 @@ def test_the_flow_structures_hand_back_bumplessly_after_an_override(structure: s
 
 def test_direct_returns_to_its_characteristic_after_an_override() -> None:
     """``direct`` has no state of its own: once safety hands back, the valves are the share's again."""
-    strategy = Strategy(config(flow_loops={"structure": "direct"}))
+    strategy = Strategy(config(flow_loops={"structure": "direct"}).strategy_params())
     x = ProcessInputs(7.0, 0.25, 0.5, acid_valve_position=25.0, base_valve_position=50.0)
     first = strategy.step(x, 7.0, 0.1)
     out = strategy.step(x, 7.0, 0.1, applied=(0.0, 0.0))

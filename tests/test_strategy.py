@@ -45,7 +45,7 @@ BASE = load_config(PILOT_IDEAL_TOML).model_dump(mode="json")  # the paper's cont
 KINDS = ("hybrid", "fuzzy", "pid")
 NAN = math.nan
 DT = 0.1
-FF_CELLS = FeedforwardConfig()
+FF_CELLS = FeedforwardConfig().to_params()
 METER_K: dict[Electrolyte, float] = {
     "h2so4": AcidConductivityMeterParams().kohlrausch_k,
     "naoh": BaseConductivityMeterParams().kohlrausch_k,
@@ -174,7 +174,7 @@ def test_kohlrausch_unusable_readings(cell: Any) -> None:
 
 @pytest.mark.parametrize(("c1", "c2"), [(0.052, 0.052), (0.03, 0.07), (0.1, 0.02), (0.001, 0.2)])
 def test_feedforward_share_is_stoichiometric(c1: float, c2: float) -> None:
-    ff = Feedforward(FeedforwardConfig(enabled=True))
+    ff = Feedforward(FeedforwardConfig(enabled=True).to_params())
     e1, e2, share = ff.step(kappa(c1, "h2so4"), kappa(c2, "naoh"), DT)
     assert e1 == pytest.approx(c1, rel=1e-9) and e2 == pytest.approx(c2, rel=1e-9)
     assert share == pytest.approx(2 * c1 / (2 * c1 + c2), rel=1e-9)
@@ -185,7 +185,7 @@ def test_feedforward_share_is_stoichiometric(c1: float, c2: float) -> None:
 
 
 def test_feedforward_filters_and_holds_through_bad_readings() -> None:
-    cfg = FeedforwardConfig(enabled=True, filter_s=5.0)
+    cfg = FeedforwardConfig(enabled=True, filter_s=5.0).to_params()
     ff = Feedforward(cfg)
     ff.step(kappa(0.05, "h2so4"), kappa(0.05, "naoh"), DT)
     c1, c2, share = ff.step(kappa(0.06, "h2so4"), kappa(0.05, "naoh"), DT)
@@ -273,7 +273,7 @@ def test_trim_is_not_dragged_along_by_a_saturated_proportional_path(excursion: f
 
 
 def test_trim_stops_integrating_at_the_share_limit() -> None:
-    h = HybridConfig(trim_rate=1e4)  # fast enough to reach the limit within a few hundred scans
+    h = HybridConfig(trim_rate=1e4).to_params()  # fast enough to reach the limit within a few hundred scans
     loop = ShareLoop(h)
     base, e = h.initial_base_share, h.excess_per_share
     shares = [loop.step(100.0, 6.5, 7.0, base, e, DT, hold=False) for _ in range(500)]
@@ -427,7 +427,7 @@ def check_strategy_output(s: Strategy, o: StrategyOutput) -> None:
     h = s.hybrid
     for v in (o.acid_valve, o.base_valve):
         assert math.isfinite(v) and 0.0 <= v <= 100.0
-    lo, hi = (s.ph_pid.output_limits) if s.kind == "pid" else (h.share_min, h.share_max)
+    lo, hi = s.outer.share_limits
     assert lo <= o.base_share <= hi
     if s.kind == "fuzzy":
         assert math.isnan(o.acid_flow_sp) and math.isnan(o.base_flow_sp)

@@ -13,18 +13,26 @@ through a backlash compensator (phplc/control/backlash.py) on their way to safet
 A bad (NaN) input never enters a block: the strategy holds its state and outputs, and the safety block downstream
 decides when holding becomes FAILSAFE. When safety overrode last scan's outputs, ``step`` is told what the valves
 actually received, and the compensators and PIDs track it so that handing back is bumpless.
+
+The kinds differ only in the outer loop, an ``OuterLoop`` (pH error → base share): ``Strategy`` (the one object the
+engine builds) does the rest — feedforward, inner loop (phplc/control/inner.py), backlash, holding — the same for
+all. A new kind is one class satisfying ``OuterLoop`` (built from ``StrategyParams``; ``start_at`` for the bumpless
+start, ``step`` once per scan with a valid pH, returning the share and its diagnostics in ``OuterOutput``), one
+parameter type on ``StrategyParams`` (built in phplc/config.py), and one entry in ``OUTER_LOOPS``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from typing import ClassVar, Protocol
 
-from ..config import ConductivityCell, Config, FeedforwardConfig, HybridConfig, PidConfig, ValveCompensation
-from .backlash import BacklashCompensator
-from .fuzzy import FuzzyBlock
-from .inner import CascadeInner, DirectInner, InnerLoop, InnerOutput, LeadLag, TrimInner, ValveFeedforward
-from .pid import Pid, PidOutput
+from .backlash import ValvesParams, make_compensator
+from .fuzzy import FuzzyParams
+from .inner import FlowLoopsParams, InnerOutput, ValveFeedforward, make_inner
+from .perscan import per_scan
+from .pid import PidOutput, PidParams, make_pid
 
 LN10 = math.log(10.0)
 NAN = math.nan
@@ -62,23 +70,59 @@ class StrategyOutput:
     holding: bool  # an input the strategy needs was bad: outputs held
 
 
-def make_pid(cfg: PidConfig, initial_output: float = 0.0) -> Pid:
-    return Pid(
-        cfg.kp,
-        cfg.ki,
-        cfg.kd,
-        setpoint_weight=cfg.setpoint_weight_p,
-        derivative_setpoint_weight=cfg.setpoint_weight_d,
-        filter_n=cfg.derivative_filter_n,
-        tracking_time=cfg.tracking_time_s,
-        output_limits=(cfg.out_min, cfg.out_max),
-        rate_limit=cfg.rate_limit_per_s,
-        initial_output=initial_output,
-    )
+@dataclass(frozen=True, slots=True)
+class HybridParams:
+    """The share loop and the operating point (``phplc.config.HybridConfig.to_params``; fields documented there)."""
+
+    total_flow: float
+    initial_base_share: float
+    share_min: float
+    share_max: float
+    excess_per_share: float
+    acid_feed_mol_l: float
+    base_carbonate_per_naoh: float
+    sulfate_k1: float
+    sulfate_k2: float
+    proportional_gain: float
+    trim_rate: float
+    trim_band: float
+    trim_slope_ph: float | None
+    trim_arm_s: float
+    bumpless_start: bool
+    trim_hold_flow_error: float
+    valve_open_acid_pct_per_flow: float
+    valve_open_base_pct_per_flow: float
 
 
-def make_compensator(cfg: ValveCompensation, initial: float) -> BacklashCompensator:
-    return BacklashCompensator(cfg.backlash_pct, min_reversal=cfg.min_reversal_pct, initial=initial)
+@dataclass(frozen=True, slots=True)
+class ConductivityCellParams:
+    """Kohlrausch's law κ = c·(Λ0 − K·√c) (``phplc.config.ConductivityCell.to_params``)."""
+
+    lambda0: float
+    kohlrausch_k: float
+
+
+@dataclass(frozen=True, slots=True)
+class FeedforwardParams:
+    """``phplc.config.FeedforwardConfig.to_params``."""
+
+    enabled: bool
+    acid_cell: ConductivityCellParams
+    base_cell: ConductivityCellParams
+    filter_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class StrategyParams:
+    """Everything the strategy reads, by config section (``phplc.config.Config.strategy_params`` builds it)."""
+
+    kind: str  # a key of OUTER_LOOPS
+    hybrid: HybridParams
+    ph_pid: PidParams
+    feedforward: FeedforwardParams
+    fuzzy: FuzzyParams
+    flow_loops: FlowLoopsParams
+    valves: ValvesParams
 
 
 CARBONATE_K1 = 10.0**-6.35
@@ -151,7 +195,7 @@ def titration_slope(
     return float(LN10 * slope / excess_per_share)
 
 
-def kohlrausch_concentration(cell: ConductivityCell, kappa: float) -> float:
+def kohlrausch_concentration(cell: ConductivityCellParams, kappa: float) -> float:
     """Invert κ = c·(Λ0 − K·√c) for c (mol/L) by Newton's method on √c; NaN if κ is not usable."""
     if not (math.isfinite(kappa) and kappa >= 0.0):
         return NAN
@@ -177,7 +221,7 @@ class Feedforward:
 
     __slots__ = ("_acid", "_base", "cfg")
 
-    def __init__(self, cfg: FeedforwardConfig) -> None:
+    def __init__(self, cfg: FeedforwardParams) -> None:
         self.cfg = cfg
         self._acid = NAN
         self._base = NAN
@@ -220,7 +264,7 @@ class ShareLoop:
         "trim",
     )
 
-    def __init__(self, cfg: HybridConfig) -> None:
+    def __init__(self, cfg: HybridParams) -> None:
         self.cfg = cfg
         self.trim = 0.0
         self._armed = False  # the error has been inside trim_band since start-up / the last setpoint change
@@ -235,7 +279,7 @@ class ShareLoop:
     def _setpoint_terms(
         self, setpoint: float, excess_per_share: float, sulfate: float, carbonate: float
     ) -> tuple[float, float, float]:
-        """(x_sp, the titration slope at the setpoint, the trim's gain factor); see ``HybridConfig.trim_slope_ph``."""
+        """(x_sp, the titration slope at the setpoint, the trim's gain factor); see ``HybridParams.trim_slope_ph``."""
         key = (setpoint, excess_per_share, sulfate, carbonate)
         if key != self._cache_key:
             cfg = self.cfg
@@ -308,63 +352,142 @@ class ShareLoop:
         return min(max(base + trim + p, cfg.share_min), cfg.share_max)
 
 
-def make_inner(cfg: Config, acid_valve: float, base_valve: float) -> InnerLoop:
-    """The inner-loop structure ``flow_loops.structure`` names, starting from these valve commands."""
-    loops = cfg.flow_loops
-    h = cfg.strategy.hybrid
-    ff = ValveFeedforward(h.valve_open_acid_pct_per_flow, h.valve_open_base_pct_per_flow)
-    if loops.structure == "direct":
-        inner: InnerLoop = DirectInner(ff)
-    elif loops.structure == "trim":
-        span = loops.trim_span_pct
-        trims = [
-            Pid(0.0, 1.0 / loops.trim_ti_s, 0.0, output_limits=(-span, span), tracking_time=loops.trim_ti_s)
-            for _ in range(2)
-        ]
-        leads = tuple(LeadLag(loops.valve_lead_s, loops.valve_lead_lag_s) for _ in range(2))
-        inner = TrimInner(ff, trims[0], trims[1], loops.acid_range, loops.base_range, (leads[0], leads[1]))
-    else:
-        acid = make_pid(loops.acid, acid_valve)
-        base = make_pid(loops.base, base_valve)
-        for pid in (acid, base):
-            pid.track(pid.last_output)  # the first scan starts bumplessly from the initial outputs
-        inner = CascadeInner(acid, base, loops.acid_range, loops.base_range)
-    inner.track(acid_valve, base_valve)
-    return inner
+# --- the outer loops: pH error → base share, one class per kind ------------------------------------------------
+
+
+@per_scan
+class OuterInputs:
+    """What an outer loop is given on a scan with a usable pH."""
+
+    ph: float  # clamped to 0–14
+    setpoint: float
+    share: float  # last scan's share
+    base: float  # the share the loop works around: the feedforward's, or hybrid.initial_base_share
+    excess_per_share: float  # E, mol/L per unit share (measured with feedforward on)
+    sulfate: float  # the tank's estimated total sulfate α, mol/L
+    carbonate: float  # and its total carbonate
+    overridden: bool  # safety overrode last scan's outputs: the share reached no valve, so do not integrate
+    flows_off: bool  # last scan's flow setpoints are not being met (the cascade's reset windup)
+
+
+@per_scan
+class OuterOutput:
+    share: float
+    fuzzy_output: float  # NaN for a kind without a fuzzy block
+    ph_pid: PidOutput | None  # the pH PID's components, for a kind that has one
+
+
+class OuterLoop(Protocol):
+    """pH error → base share, with a bumpless start and tracking of overrides (see the module docstring)."""
+
+    #: Valves straight from the share through the valve characteristic: no flow loops, no flow setpoints, valves
+    #: held while the pH is bad (the paper's fuzzy-only baseline); chosen at construction.
+    open_loop: ClassVar[bool]
+
+    @property
+    def share_limits(self) -> tuple[float, float]:
+        """The shares ``step`` can return."""
+        ...
+
+    def start_at(self, share: float) -> None:
+        """Make the first scan's share ``share`` (the measured one: bumpless start)."""
+        ...
+
+    def step(self, x: OuterInputs, dt: float) -> OuterOutput: ...
+
+
+class HybridOuter:
+    """``hybrid``: the fuzzy block's output is the share loop's velocity trim (``ShareLoop``)."""
+
+    __slots__ = ("fuzzy", "loop")
+    open_loop: ClassVar[bool] = False
+
+    def __init__(self, p: StrategyParams) -> None:
+        self.fuzzy = p.fuzzy.block()
+        self.loop = ShareLoop(p.hybrid)
+
+    @property
+    def share_limits(self) -> tuple[float, float]:
+        return self.loop.cfg.share_min, self.loop.cfg.share_max
+
+    def start_at(self, share: float) -> None:
+        self.loop.start_at(share)
+
+    def step(self, x: OuterInputs, dt: float) -> OuterOutput:
+        u = self.fuzzy.step(x.setpoint - x.ph).output
+        hold = x.overridden or x.flows_off
+        share = self.loop.step(u, x.ph, x.setpoint, x.base, x.excess_per_share, dt, hold, x.sulfate, x.carbonate)
+        return OuterOutput(share, u, None)
+
+
+class FuzzyOuter(HybridOuter):
+    """``fuzzy``: the hybrid's share, driving the valves open loop (the paper's experiment-3 baseline)."""
+
+    __slots__ = ()
+    open_loop: ClassVar[bool] = True
+
+
+class PidOuter:
+    """``pid``: one PID on pH whose output is the share (the classic baseline)."""
+
+    __slots__ = ("ph_pid",)
+    open_loop: ClassVar[bool] = False
+
+    def __init__(self, p: StrategyParams) -> None:
+        self.ph_pid = make_pid(p.ph_pid, p.hybrid.initial_base_share)
+        self.ph_pid.track(self.ph_pid.last_output)
+
+    @property
+    def share_limits(self) -> tuple[float, float]:
+        return self.ph_pid.output_limits
+
+    def start_at(self, share: float) -> None:
+        self.ph_pid.track(share)
+
+    def step(self, x: OuterInputs, dt: float) -> OuterOutput:
+        if x.overridden:
+            self.ph_pid.track(x.share)  # hold the share, re-seed the integral for a bumpless return
+        out = self.ph_pid.step(x.setpoint, x.ph, dt)
+        return OuterOutput(out.output, NAN, out)
+
+
+#: ``strategy.kind`` → its outer loop: the one list of kinds (phplc/config.py checks its own against it).
+OUTER_LOOPS: Mapping[str, Callable[[StrategyParams], OuterLoop]] = {
+    "hybrid": HybridOuter,
+    "fuzzy": FuzzyOuter,
+    "pid": PidOuter,
+}
 
 
 class Strategy:
-    """All three strategies share the blocks; ``kind`` chooses the wiring of the outer loop, ``flow_loops.structure``
-    the inner one (phplc/control/inner.py)."""
+    """The strategy the engine runs: the kind's outer loop (``OUTER_LOOPS``), then the inner structure
+    ``flow_loops.structure`` names (``direct`` for an open-loop kind), then backlash compensation."""
 
-    def __init__(self, cfg: Config) -> None:
-        self.kind = cfg.strategy.kind
-        self.hybrid = cfg.strategy.hybrid
-        loops = cfg.flow_loops
+    def __init__(self, params: StrategyParams) -> None:
+        self.kind = params.kind
+        self.hybrid = h = params.hybrid
+        self.outer = OUTER_LOOPS[params.kind](params)
+        self._open_loop = self.outer.open_loop
+        #: Whether safety counts bad flow readings against the scan: every kind that has flow loops.
+        self.uses_flow_meters = not self._open_loop
+        loops = replace(params.flow_loops, structure="direct") if self._open_loop else params.flow_loops
         self.acid_range = loops.acid_range
         self.base_range = loops.base_range
-        self.fuzzy = FuzzyBlock.from_controller(cfg.fuzzy.build(), cfg.fuzzy.table_points)
-        s0 = self.hybrid.initial_base_share
-        f_tot = self.hybrid.total_flow
-        # The paper's fuzzy-only baseline drives the valves straight from the share (no flow loops).
-        self._cfg = (
-            cfg
-            if self.kind != "fuzzy"
-            else cfg.model_copy(update={"flow_loops": loops.model_copy(update={"structure": "direct"})})
-        )
+        self._meets_setpoints = loops.structure != "direct"  # a structure that closes on the flow meters
+        self._valve_params = params.valves
+        s0 = h.initial_base_share
+        f_tot = h.total_flow
+        ff = ValveFeedforward(h.valve_open_acid_pct_per_flow, h.valve_open_base_pct_per_flow)
         self.inner = make_inner(
-            self._cfg, 100.0 * (1 - s0) * f_tot / self.acid_range, 100.0 * s0 * f_tot / self.base_range
+            loops, ff, 100.0 * (1 - s0) * f_tot / self.acid_range, 100.0 * s0 * f_tot / self.base_range
         )
-        self.ph_pid = make_pid(cfg.strategy.ph_pid, s0)
-        self.ph_pid.track(self.ph_pid.last_output)
-        self.loop = ShareLoop(self.hybrid)
-        self.ff = Feedforward(cfg.strategy.feedforward) if cfg.strategy.feedforward.enabled else None
+        self.ff = Feedforward(params.feedforward) if params.feedforward.enabled else None
         self._share = s0
         self._ff_share = NAN
         self._started = False
         self._valves = self.inner.valves  # before backlash compensation
-        self.acid_comp = make_compensator(cfg.valves.acid, self._valves[0])
-        self.base_comp = make_compensator(cfg.valves.base, self._valves[1])
+        self.acid_comp = make_compensator(params.valves.acid, self._valves[0])
+        self.base_comp = make_compensator(params.valves.base, self._valves[1])
 
     @property
     def initial_valves(self) -> tuple[float, float]:
@@ -378,17 +501,15 @@ class Strategy:
         if self.hybrid.bumpless_start and math.isfinite(x.acid_valve_position) and math.isfinite(x.base_valve_position):
             self._valves = (x.acid_valve_position, x.base_valve_position)
             self.inner.track(*self._valves)
-            self.acid_comp = make_compensator(self._cfg.valves.acid, self._valves[0])
-            self.base_comp = make_compensator(self._cfg.valves.base, self._valves[1])
+            self.acid_comp = make_compensator(self._valve_params.acid, self._valves[0])
+            self.base_comp = make_compensator(self._valve_params.base, self._valves[1])
         total = x.acid_flow + x.base_flow
         if self.hybrid.bumpless_start and math.isfinite(total) and total > 0.05 * self.hybrid.total_flow:
-            measured = min(max(x.base_flow / total, self.hybrid.share_min), self.hybrid.share_max)
-            self.loop.start_at(measured)
-            self.ph_pid.track(measured)
+            self.outer.start_at(min(max(x.base_flow / total, self.hybrid.share_min), self.hybrid.share_max))
 
     def _flows_off_setpoint(self, x: ProcessInputs) -> bool:
         """Whether last scan's flow setpoints are not being met (so the outer loop must not integrate)."""
-        if self.kind == "fuzzy" or self._cfg.flow_loops.structure == "direct":
+        if not self._meets_setpoints:
             return False
         tol = self.hybrid.trim_hold_flow_error
         f_tot = self.hybrid.total_flow
@@ -431,25 +552,20 @@ class Strategy:
         ph = min(max(x.ph, 0.0), 14.0)  # garbled but finite: the PID's and the characterizer's math must not overflow
         if not holding:
             # While safety overrides the valves the share reaches no valve: integrating it would wind up.
-            if self.kind == "pid":
-                if applied is not None:
-                    self.ph_pid.track(self._share)  # hold the share, re-seed the integral for a bumpless return
-                ph_out = self.ph_pid.step(setpoint, ph, dt)
-                self._share = ph_out.output
-            else:
-                u = self.fuzzy.step(setpoint - ph).output
-                hold = applied is not None or self._flows_off_setpoint(x)
-                self._share = self.loop.step(u, ph, setpoint, base, excess_per_share, dt, hold, sulfate, carbonate)
+            off, overridden = self._flows_off_setpoint(x), applied is not None
+            ox = OuterInputs(ph, setpoint, self._share, base, excess_per_share, sulfate, carbonate, overridden, off)
+            out = self.outer.step(ox, dt)
+            self._share, u, ph_out = out.share, out.fuzzy_output, out.ph_pid
         share = self._share
         f_tot = h.total_flow
         acid_sp, base_sp = (1.0 - share) * f_tot, share * f_tot
 
-        if holding and self.kind == "fuzzy":
+        if holding and self._open_loop:
             inner = InnerOutput(self._valves[0], self._valves[1], None, None, True)
         else:  # the flow loops keep following the held share's setpoints
             inner = self.inner.step(acid_sp, base_sp, x.acid_flow, x.base_flow, dt)
         self._valves = (inner.acid_valve, inner.base_valve)
-        if self.kind == "fuzzy":
+        if self._open_loop:
             acid_sp = base_sp = NAN
         return StrategyOutput(
             acid_valve=self.acid_comp.step(inner.acid_valve),

@@ -46,7 +46,7 @@ class Controller:
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
         self.setpoint = SetpointBlock(cfg.setpoint.to_params())
-        self.strategy = Strategy(cfg)
+        self.strategy = Strategy(cfg.strategy_params())
         self.safety = Safety(cfg.safety.to_params(), self.strategy.initial_valves)
         self._override_prev: tuple[float, float] | None = None
 
@@ -77,7 +77,7 @@ class Controller:
                 base_flow_ok=not math.isnan(base_flow),
                 acid_valve_position=_usable(x.acid_valve_position),
                 base_valve_position=_usable(x.base_valve_position),
-                uses_flows=self.strategy.kind != "fuzzy",
+                uses_flows=self.strategy.uses_flow_meters,
                 recording_ok=x.recording_ok,
             ),
             (st.acid_valve, st.base_valve),
