@@ -19,10 +19,6 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "phplc"
 
-#: Control modules that still import their parameter types from the config: the control-quality rewrite (the
-#: lead's) moves them to their own parameter objects and empties this set. Nothing else may be added here.
-PENDING_CONTROL_REWRITE = {"phplc.control.strategy"}
-
 #: The layers, lowest first: a module may import from its own layer and the ones below, never above. ``phplc.config``
 #: and the helpers at the top of the package sit between control and the engine.
 LAYERS: tuple[tuple[str, ...], ...] = (
@@ -99,18 +95,9 @@ def test_the_walk_sees_the_package() -> None:
 
 @pytest.mark.parametrize("module", sorted(m for m in GRAPH if m.startswith("phplc.control")))
 def test_control_imports_neither_pydantic_nor_the_config(module: str) -> None:
-    if module in PENDING_CONTROL_REWRITE:
-        pytest.xfail("pending the control rewrite: still imports its parameters from phplc.config")
     assert "pydantic" not in _external(module)
     bad = {m for m in GRAPH[module] if not m.startswith("phplc.control")}
     assert not bad, f"{module} imports {sorted(bad)}: control blocks depend on nothing outside control/"
-
-
-def test_pending_list_holds_only_real_violations() -> None:
-    """Once a pending module obeys the rule it must leave the list, so the list cannot hide new violations."""
-    for module in PENDING_CONTROL_REWRITE:
-        assert module in GRAPH, f"{module} no longer exists: drop it from PENDING_CONTROL_REWRITE"
-        assert any(not m.startswith("phplc.control") for m in GRAPH[module]), f"{module} obeys the rule now"
 
 
 def test_no_import_cycles() -> None:
@@ -151,7 +138,7 @@ def test_layers_point_down() -> None:
     upward = []
     for module, deps in GRAPH.items():
         mine = _layer(module)
-        if mine is None or module in PENDING_CONTROL_REWRITE:
+        if mine is None:
             continue
         for dep in deps:
             theirs = _layer(dep)
