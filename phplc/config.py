@@ -36,6 +36,7 @@ from .control.fuzzy import (
     MembershipFunction,
 )
 from .control.inner import FlowLoopsParams, InnerStructure
+from .control.invariant import ModelParams
 from .control.pid import PidParams
 from .control.safety import SafetyParams
 from .control.setpoint import SetpointParams
@@ -53,7 +54,7 @@ from .control.strategy import (
 DType = Literal["int16", "uint16", "int32", "uint32", "float32"]
 WordOrder = Literal["big", "little"]
 TableName = Literal["input", "holding"]
-StrategyKind = Literal["hybrid", "fuzzy", "pid"]  # the keys of control.strategy.OUTER_LOOPS (checked below)
+StrategyKind = Literal["hybrid", "fuzzy", "pid", "model"]  # the keys of control.strategy.OUTER_LOOPS (checked below)
 ClockKind = Literal["realtime", "lockstep"]
 
 
@@ -268,6 +269,13 @@ class FlowLoopsConfig(Model):
         "cancel it (0: none)",
     )
     valve_lead_lag_s: float = Field(5.0, gt=0, description="trim: the residual lag that keeps the lead quiet, s")
+    trim_meter_lag_s: float = Field(
+        0.0,
+        ge=0,
+        description="trim: compare each meter with its setpoint passed through this lag, s: the meter's damping plus "
+        "the line's dead time, so the trim integrates what the valve characteristic gets wrong and not the "
+        "transient of every move (0: with the setpoint itself)",
+    )
     acid: PidConfig = PidConfig()
     base: PidConfig = PidConfig()
     acid_range: float = Field(1.0, gt=0, description="flow that is 100 % for the acid loop (tag units)")
@@ -412,9 +420,23 @@ class FeedforwardConfig(Model):
     filter_s: float = Field(
         20.0, gt=0, description="low-pass time constant of the concentration estimates (filters the cells' noise)"
     )
+    lead_s: float = Field(
+        0.0,
+        ge=0,
+        description="dynamic compensation: lead on the feedforward share, s: the conductivity cells' damping, to "
+        "cancel it (0: a static feedforward)",
+    )
+    lag_s: float = Field(1.0, gt=0, description="dynamic compensation: the residual lag that keeps the lead quiet, s")
 
     def to_params(self) -> FeedforwardParams:
-        return FeedforwardParams(self.enabled, self.acid_cell.to_params(), self.base_cell.to_params(), self.filter_s)
+        return FeedforwardParams(
+            self.enabled,
+            self.acid_cell.to_params(),
+            self.base_cell.to_params(),
+            self.filter_s,
+            self.lead_s,
+            self.lag_s,
+        )
 
 
 class PhPidConfig(PidConfig):
@@ -427,11 +449,43 @@ class PhPidConfig(PidConfig):
     out_max: float = 0.95
 
 
+class ModelConfig(Model):
+    """The ``model`` strategy (phplc/control/invariant.py): what it knows of the tank, and its three time constants.
+
+    The feeds are the hybrid section's (``acid_feed_mol_l``, ``excess_per_share``, ``base_carbonate_per_naoh``, or
+    the conductivity estimates with feedforward on), so one config describes the plant once for every kind.
+    """
+
+    tank_volume: float = Field(2.5, gt=0, description="liquid volume of the mixer, in the flow tags' volume unit")
+    flow_time_unit_s: float = Field(
+        60.0, gt=0, description="seconds per the flow tags' time unit (60 for L/min, 1 for ml/s)"
+    )
+    electrode_tau_s: float = Field(5.0, gt=0, description="pH electrode and transmitter lag, s (its data sheet)")
+    observer_time_s: float = Field(
+        10.0, gt=0, description="the observer pulls its tank estimate onto the measured pH within this, s"
+    )
+    disturbance_time_s: float = Field(
+        200.0,
+        gt=0,
+        description="and learns a steady disturbance (a feed off its estimate, an unknown buffer) within this, s: "
+        "the strategy's integral action",
+    )
+    closed_loop_time_s: float = Field(
+        20.0,
+        gt=0,
+        description="the law's time constant for the tank's excess base, s: above the flow loops' and valves' lag",
+    )
+
+    def to_params(self) -> ModelParams:
+        return ModelParams(**self.model_dump())
+
+
 class StrategyConfig(Model):
     kind: StrategyKind = "hybrid"
     hybrid: HybridConfig = HybridConfig()
     ph_pid: PhPidConfig = PhPidConfig()
     feedforward: FeedforwardConfig = FeedforwardConfig()
+    model: ModelConfig = ModelConfig()
 
 
 if set(get_args(StrategyKind)) != set(OUTER_LOOPS):  # pragma: no cover - a programming error, caught at import
@@ -619,6 +673,7 @@ class Config(Model):
             fuzzy=self.fuzzy.to_params(),
             flow_loops=self.flow_loops.to_params(),
             valves=self.valves.to_params(),
+            model=st.model.to_params(),
         )
 
     def tag(self, name: str) -> Tag:

@@ -446,3 +446,24 @@ def test_play_loops_until_stopped(run: Run) -> None:
     assert not pb.finished.is_set() and pb.scans_served > SCANS
     pb.stop()
     assert pb.wait(5.0) and pb.error is None
+
+
+@pytest.mark.parametrize("structure", ["pid", "trim", "direct"])
+@pytest.mark.parametrize("kind", ["hybrid", "fuzzy", "pid", "model"])
+def test_every_strategy_and_inner_structure_verifies_bit_for_bit(tmp_path: Path, kind: str, structure: str) -> None:
+    """A real run of each outer loop on each inner structure (trim with its lead and meter lag on, feedforward on,
+    a setpoint step inside the run) re-runs from its log to the last bit."""
+    loops: dict[str, Any] = {"structure": structure}
+    if structure == "trim":
+        loops |= {"valve_lead_s": 48.0, "trim_meter_lag_s": 13.0}
+    ff = {"enabled": True, "lead_s": 5.0, "lag_s": 1.0, "filter_s": 1.0}
+    changed = record(
+        tmp_path,
+        15.0,
+        strategy={"kind": kind, "feedforward": ff},
+        flow_loops=loops,
+        setpoint={"schedule": [{"at_s": 5.0, "ph": 8.0}]},
+    )
+    result = verify(open_log(changed.files))
+    assert result.divergence is None and result.scans_verified == 150
+    assert changed.scans[-1]["sp"] == 8.0

@@ -23,10 +23,9 @@ from phplc.control.strategy import (
     ShareLoop,
     Strategy,
     StrategyOutput,
-    excess_base,
     kohlrausch_concentration,
-    titration_slope,
 )
+from phplc.control.titration import excess_base, titration_slope
 from phplc.engine.controller import Controller, ControllerInputs, ControllerOutputs
 from plant_emulator import chemistry
 from plant_emulator.instruments import (

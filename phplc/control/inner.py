@@ -46,6 +46,7 @@ class FlowLoopsParams:
     trim_span_pct: float
     valve_lead_s: float
     valve_lead_lag_s: float
+    trim_meter_lag_s: float
     acid: PidParams
     base: PidParams
     acid_range: float
@@ -157,7 +158,18 @@ class CascadeInner:
 class TrimInner:
     """``trim``: valve = feedforward(setpoint) + slow integral of the flow error (PIDs with only an I term)."""
 
-    __slots__ = ("_pending", "_valves", "acid_range", "acid_trim", "base_range", "base_trim", "ff", "leads")
+    __slots__ = (
+        "_expected",
+        "_pending",
+        "_valves",
+        "acid_range",
+        "acid_trim",
+        "base_range",
+        "base_trim",
+        "ff",
+        "leads",
+        "meter_lag_s",
+    )
 
     def __init__(
         self,
@@ -167,8 +179,11 @@ class TrimInner:
         acid_range: float,
         base_range: float,
         leads: tuple[LeadLag, LeadLag] | None = None,
+        meter_lag_s: float = 0.0,
     ) -> None:
         self.ff = ff
+        self.meter_lag_s = meter_lag_s
+        self._expected = (math.nan, math.nan)
         self.leads = leads or (LeadLag(0.0, 1.0), LeadLag(0.0, 1.0))
         self.acid_trim, self.base_trim = acid_trim, base_trim
         self.acid_range, self.base_range = acid_range, base_range
@@ -192,6 +207,16 @@ class TrimInner:
             self.acid_trim.track(self._pending[0] - fa)
             self.base_trim.track(self._pending[1] - fb)
             self._pending = None
+            self._expected = (acid_sp, base_sp)
+        if self.meter_lag_s > 0.0:
+            # What the meters should read now: the setpoints through the meters' damping and the line's dead time.
+            # The trim integrates only what the characteristic gets wrong, not the transient of every move.
+            a = math.exp(-dt / self.meter_lag_s)
+            ea, eb = self._expected
+            ea = acid_sp if math.isnan(ea) else acid_sp + (ea - acid_sp) * a
+            eb = base_sp if math.isnan(eb) else base_sp + (eb - base_sp) * a
+            self._expected = (ea, eb)
+            acid_sp, base_sp = ea, eb
         acid_out = flow_loop(self.acid_trim, acid_sp, acid_flow, self.acid_range, dt)
         base_out = flow_loop(self.base_trim, base_sp, base_flow, self.base_range, dt)
         ta = self.acid_trim.last_output if acid_out is None else acid_out.output
@@ -233,7 +258,7 @@ def make_inner(p: FlowLoopsParams, ff: ValveFeedforward, acid_valve: float, base
             Pid(0.0, 1.0 / p.trim_ti_s, 0.0, output_limits=(-span, span), tracking_time=p.trim_ti_s) for _ in range(2)
         ]
         leads = tuple(LeadLag(p.valve_lead_s, p.valve_lead_lag_s) for _ in range(2))
-        inner = TrimInner(ff, trims[0], trims[1], p.acid_range, p.base_range, (leads[0], leads[1]))
+        inner = TrimInner(ff, trims[0], trims[1], p.acid_range, p.base_range, (leads[0], leads[1]), p.trim_meter_lag_s)
     else:
         acid = make_pid(p.acid, acid_valve)
         base = make_pid(p.base, base_valve)

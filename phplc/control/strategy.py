@@ -30,11 +30,12 @@ from typing import ClassVar, Protocol
 
 from .backlash import ValvesParams, make_compensator
 from .fuzzy import FuzzyParams
-from .inner import FlowLoopsParams, InnerOutput, ValveFeedforward, make_inner
+from .inner import FlowLoopsParams, InnerOutput, LeadLag, ValveFeedforward, make_inner
+from .invariant import InvariantObserver, ModelParams
 from .perscan import per_scan
 from .pid import PidOutput, PidParams, make_pid
+from .titration import excess_base, titration_slope
 
-LN10 = math.log(10.0)
 NAN = math.nan
 #: mol/L: below this the feed concentration estimates are too small to scale the share loop by.
 MIN_EXCESS_PER_SHARE = 1e-9
@@ -110,6 +111,8 @@ class FeedforwardParams:
     acid_cell: ConductivityCellParams
     base_cell: ConductivityCellParams
     filter_s: float
+    lead_s: float
+    lag_s: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,76 +126,7 @@ class StrategyParams:
     fuzzy: FuzzyParams
     flow_loops: FlowLoopsParams
     valves: ValvesParams
-
-
-CARBONATE_K1 = 10.0**-6.35
-"""First dissociation constant of carbonic acid, 25 °C (pK 6.35)."""
-CARBONATE_K2 = 10.0**-10.33
-"""Second dissociation constant of carbonic acid, 25 °C (pK 10.33)."""
-
-
-def _carbonate_held(h: float, k1: float, k2: float) -> float:
-    """n̄ of carbonate at [H⁺] = h: the protons it has given up, [HCO3⁻] + 2·[CO3²⁻] per unit total."""
-    return (k1 * h + 2.0 * k1 * k2) / (h * h + k1 * h + k1 * k2)
-
-
-def _carbonate_sensitivity(h: float, k1: float, k2: float) -> float:
-    """h·dn̄/dh of carbonate: how fast that number moves with the pH (for the titration slope only)."""
-    n = k1 * h + 2.0 * k1 * k2
-    d = h * h + k1 * h + k1 * k2
-    return h * (k1 * d - n * (2.0 * h + k1)) / (d * d)
-
-
-def excess_base(
-    ph: float,
-    sulfate: float = 0.0,
-    k1: float = 1e3,
-    k2: float = 0.012,
-    carbonate: float = 0.0,
-    ck1: float = CARBONATE_K1,
-    ck2: float = CARBONATE_K2,
-) -> float:
-    """The titration characterizer: excess strong base β − 2α (mol/L) of a sulfate solution at ``ph``.
-
-    From the charge balance of the paper's model (eqs. 5–10): β − 2α = [OH⁻] − [H⁺] − [HSO4⁻] − 2[H2SO4]. It is
-    linear in the reagent ratio, which makes the loop linear where the pH scale is not. Exact given the tank's total
-    sulfate α (``sulfate``); the strategy estimates α from the acid share and concentration. With ``sulfate`` 0 it
-    is the strong acid–strong base curve, which below pH 6 sees only ~40 % of the acid and puts sulfate's
-    equivalence point at pH 7.25 instead of 7. ``carbonate``: the tank's total carbonate (the buffer a NaOH feed
-    takes up from air), which holds back [HCO3⁻] + 2·[CO3²⁻] of the base.
-    """
-    h = 10.0 ** (-ph)
-    x = 10.0 ** (ph - 14.0) - h
-    if sulfate > 0.0:  # the acid sulfate holds back from the free [H⁺]: [HSO4⁻] + 2·[H2SO4]
-        x -= sulfate * (k1 * h + 2.0 * h * h) / (h * h + k1 * h + k1 * k2)
-    if carbonate > 0.0:
-        x += carbonate * _carbonate_held(h, ck1, ck2)
-    return float(x)
-
-
-def titration_slope(
-    ph: float,
-    excess_per_share: float,
-    sulfate: float = 0.0,
-    k1: float = 1e3,
-    k2: float = 0.012,
-    carbonate: float = 0.0,
-    ck1: float = CARBONATE_K1,
-    ck2: float = CARBONATE_K2,
-) -> float:
-    """Base share change per pH unit at ``ph`` on the titration curve: d(share)/d(pH) = d(excess_base)/dpH / E."""
-    h = 10.0 ** (-ph)
-    slope = 10.0 ** (ph - 14.0) + h
-    if sulfate > 0.0:
-        # d/dpH of −α·(k1·h + 2h²)/(h² + k1·h + k1·k2), with dh/dpH = −ln10·h.
-        n = k1 * h + 2.0 * h * h
-        d = h * h + k1 * h + k1 * k2
-        dn = k1 + 4.0 * h
-        dd = 2.0 * h + k1
-        slope += sulfate * h * (dn * d - n * dd) / (d * d)
-    if carbonate > 0.0:  # d/dpH of C·n̄(h) = −ln10·C·h·dn̄/dh
-        slope -= carbonate * _carbonate_sensitivity(h, ck1, ck2)
-    return float(LN10 * slope / excess_per_share)
+    model: ModelParams
 
 
 def kohlrausch_concentration(cell: ConductivityCellParams, kappa: float) -> float:
@@ -217,14 +151,20 @@ def kohlrausch_concentration(cell: ConductivityCellParams, kappa: float) -> floa
 
 
 class Feedforward:
-    """Estimates feed concentrations from the tank conductivities and the stoichiometric base share."""
+    """Estimates feed concentrations from the tank conductivities and the stoichiometric base share.
 
-    __slots__ = ("_acid", "_base", "cfg")
+    The share passes a lead–lag (``lead_s``/``lag_s``): a feed change enters the tank at once, but the cells see it
+    through their damping and the flows follow through the flow loops, so a static feedforward is always late; the
+    lead cancels the cells' damping (the instrument's figure), and the flows catch up sooner.
+    """
+
+    __slots__ = ("_acid", "_base", "_dynamics", "cfg")
 
     def __init__(self, cfg: FeedforwardParams) -> None:
         self.cfg = cfg
         self._acid = NAN
         self._base = NAN
+        self._dynamics = LeadLag(cfg.lead_s, cfg.lag_s)
 
     def step(self, acid_kappa: float, base_kappa: float, dt: float) -> tuple[float, float, float]:
         """(acid conc, base conc, stoichiometric base share); NaN share if either estimate is unavailable."""
@@ -239,7 +179,7 @@ class Feedforward:
         if not (math.isfinite(c1) and math.isfinite(c2)) or c1 + c2 <= 0.0 or 2.0 * c1 + c2 <= 0.0:
             return c1, c2, NAN
         # H2SO4 is diprotic: stoichiometry F2·C2 = 2·F1·C1 with F1 + F2 fixed.
-        return c1, c2, 2.0 * c1 / (2.0 * c1 + c2)
+        return c1, c2, self._dynamics.step(2.0 * c1 / (2.0 * c1 + c2), dt)
 
 
 class ShareLoop:
@@ -368,6 +308,9 @@ class OuterInputs:
     carbonate: float  # and its total carbonate
     overridden: bool  # safety overrode last scan's outputs: the share reached no valve, so do not integrate
     flows_off: bool  # last scan's flow setpoints are not being met (the cascade's reset windup)
+    acid_flow: float  # the measured flows (NaN: bad), for a kind with a model of the tank
+    base_flow: float
+    acid_feed: float  # C1, mol/L of H2SO4 (measured with feedforward on): the base feed's NaOH is E − 2·C1
 
 
 @per_scan
@@ -451,11 +394,55 @@ class PidOuter:
         return OuterOutput(out.output, NAN, out)
 
 
+class ModelOuter:
+    """``model``: the reaction-invariant observer and its law (phplc/control/invariant.py); no fuzzy, no PID.
+
+    It keeps no integrator of its own (the observer's disturbance estimate is its integral action, driven by the
+    innovation), so an override or saturation needs no tracking: the observer follows the measured flows whatever
+    the valves were given.
+    """
+
+    __slots__ = ("_limits", "_start_share", "co2_per_naoh", "observer", "total_flow")
+    open_loop: ClassVar[bool] = False
+
+    def __init__(self, p: StrategyParams) -> None:
+        h = p.hybrid
+        self.observer = InvariantObserver(p.model, h.sulfate_k1, h.sulfate_k2)
+        self._limits = (h.share_min, h.share_max)
+        self.total_flow = h.total_flow
+        self.co2_per_naoh = h.base_carbonate_per_naoh
+        self._start_share = NAN
+
+    @property
+    def share_limits(self) -> tuple[float, float]:
+        return self._limits
+
+    def start_at(self, share: float) -> None:
+        self._start_share = share
+
+    def step(self, x: OuterInputs, dt: float) -> OuterOutput:
+        feeds = (x.acid_feed, max(x.excess_per_share - 2.0 * x.acid_feed, 0.0), self.co2_per_naoh)
+        obs = self.observer
+        if not obs.started:
+            # The tank taken as settled at the measured pH and the share it runs at (or starts from).
+            bumpless = math.isfinite(self._start_share)
+            s = self._start_share if bumpless else x.share
+            obs.start(x.ph, (1.0 - s) * feeds[0], s * feeds[1] * feeds[2])
+            if bumpless:
+                return OuterOutput(s, NAN, None)
+        else:
+            obs.predict((x.acid_flow, x.base_flow), feeds, dt)
+            obs.correct(x.ph, dt)
+        share = obs.share_for(x.setpoint, self.total_flow, feeds)
+        return OuterOutput(min(max(share, self._limits[0]), self._limits[1]), NAN, None)
+
+
 #: ``strategy.kind`` → its outer loop: the one list of kinds (phplc/config.py checks its own against it).
 OUTER_LOOPS: Mapping[str, Callable[[StrategyParams], OuterLoop]] = {
     "hybrid": HybridOuter,
     "fuzzy": FuzzyOuter,
     "pid": PidOuter,
+    "model": ModelOuter,
 }
 
 
@@ -553,7 +540,20 @@ class Strategy:
         if not holding:
             # While safety overrides the valves the share reaches no valve: integrating it would wind up.
             off, overridden = self._flows_off_setpoint(x), applied is not None
-            ox = OuterInputs(ph, setpoint, self._share, base, excess_per_share, sulfate, carbonate, overridden, off)
+            ox = OuterInputs(
+                ph,
+                setpoint,
+                self._share,
+                base,
+                excess_per_share,
+                sulfate,
+                carbonate,
+                overridden,
+                off,
+                x.acid_flow,
+                x.base_flow,
+                acid_conc,
+            )
             out = self.outer.step(ox, dt)
             self._share, u, ph_out = out.share, out.fuzzy_output, out.ph_pid
         share = self._share

@@ -1,0 +1,135 @@
+"""The ``model`` strategy's core: a reaction-invariant observer of the mixer tank and a control law in its space.
+
+The tank's state is three reaction invariants (mol/L): x, the excess of strong base over strong acid equivalents
+(β − 2α of the paper; linear in the mix, so the tank's mass balance is linear in it), α, total sulfate, and c, total
+carbonate (the buffer a NaOH feed takes up from air). The pH is a static function of them (``excess_base``); only x
+is controlled, α and c shape the titration curve (Wright & Kravaris 1991, strong-acid equivalents; Henson & Seborg
+1994, the invariants of this plant's chemistry).
+
+Each scan the observer
+
+1. predicts the invariants from the measured flows and the feed compositions (the mass balance of a well-mixed tank
+   of known volume, exact for flows held over the scan), plus an estimated disturbance rate d on x (what the model
+   does not know: a feed concentration off its estimate, a valve passing more than its meter says, a buffer);
+2. predicts the electrode's reading through its first-order lag;
+3. corrects x and d from the innovation (measured − predicted reading), mapped to x by the titration curve's slope
+   at the predicted reading: x within ``observer_time_s``, d within ``disturbance_time_s``.
+
+The law then asks for the base share that makes the predicted x approach its setpoint value, excess_base(pH_sp), as
+a first-order response of time constant ``closed_loop_time_s``: the mass balance solved for the share. It has no
+integrator of its own: d is the integral action, and it is an estimate of the plant driven by the innovation, not by
+the control error, so saturation or a safety override cannot wind it up. At steady state the innovation is zero, so
+the pH is the setpoint whatever the carbonate belief: a wrong buffer belief costs dynamics, never offset.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .titration import excess_base, titration_slope
+
+__all__ = ["InvariantObserver", "ModelParams", "ph_at_excess"]
+
+
+@dataclass(frozen=True, slots=True)
+class ModelParams:
+    """The ``model`` strategy (``phplc.config.ModelConfig.to_params``; fields documented there)."""
+
+    tank_volume: float
+    flow_time_unit_s: float
+    electrode_tau_s: float
+    observer_time_s: float
+    disturbance_time_s: float
+    closed_loop_time_s: float
+
+
+def ph_at_excess(
+    x: float, sulfate: float, carbonate: float, k1: float, k2: float, guess: float = 7.0, tol: float = 1e-10
+) -> float:
+    """The pH at which ``excess_base`` equals ``x``: safeguarded Newton on a bracket of 0–14 (it is increasing)."""
+    lo, hi = 0.0, 14.0
+    p = min(max(guess, lo), hi)
+    for _ in range(80):
+        f = excess_base(p, sulfate, k1, k2, carbonate) - x
+        if f > 0.0:
+            hi = p
+        else:
+            lo = p
+        d = titration_slope(p, 1.0, sulfate, k1, k2, carbonate)
+        q = p - f / d if d > 0.0 else math.nan
+        if not lo < q < hi:  # Newton left the bracket (or the curve is flat there): bisect
+            q = 0.5 * (lo + hi)
+        if abs(q - p) <= tol:
+            return q
+        p = q
+    return p
+
+
+class InvariantObserver:
+    """The tank's invariants and the electrode's reading, predicted from flows and corrected from the pH.
+
+    Flows are in the flow tags' units (``flow_time_unit_s`` seconds per their time unit, e.g. 60 for L/min) and the
+    volume in the same volume unit; concentrations in mol/L.
+    """
+
+    __slots__ = ("alpha", "carbonate", "d", "k1", "k2", "model_ph", "p", "reading", "x")
+
+    def __init__(self, p: ModelParams, k1: float, k2: float) -> None:
+        self.p, self.k1, self.k2 = p, k1, k2
+        self.x = self.alpha = self.carbonate = math.nan
+        self.d = 0.0  # mol/L/s on x
+        self.model_ph = self.reading = math.nan
+
+    @property
+    def started(self) -> bool:
+        return math.isfinite(self.x)
+
+    def start(self, ph: float, alpha: float, carbonate: float) -> None:
+        """Start at the measured pH, taken as settled, with the tank's sulfate and carbonate as estimated."""
+        self.alpha, self.carbonate = alpha, carbonate
+        self.x = excess_base(ph, alpha, self.k1, self.k2, carbonate)
+        self.model_ph = self.reading = ph
+        self.d = 0.0
+
+    def predict(self, flows: tuple[float, float], feeds: tuple[float, float, float], dt: float) -> None:
+        """Mix the tank for ``dt`` with (acid, base) ``flows`` of feeds (C1 H2SO4, C2 NaOH, CO2 per NaOH)."""
+        f1, f2 = flows
+        if math.isfinite(f1) and math.isfinite(f2):  # a bad flow reading: the mixing is unknown, hold
+            f1, f2 = max(f1, 0.0), max(f2, 0.0)
+            total = f1 + f2
+            if total > 0.0:
+                c1, c2, co2 = feeds
+                k = math.exp(-total / self.p.flow_time_unit_s * dt / self.p.tank_volume)
+                x_in = (f2 * c2 - 2.0 * f1 * c1) / total
+                a_in = f1 * c1 / total
+                c_in = f2 * c2 * co2 / total
+                self.x = x_in + (self.x - x_in) * k
+                self.alpha = a_in + (self.alpha - a_in) * k
+                self.carbonate = c_in + (self.carbonate - c_in) * k
+        self.x += self.d * dt
+        self.model_ph = ph_at_excess(self.x, self.alpha, self.carbonate, self.k1, self.k2, self.model_ph)
+        a = math.exp(-dt / self.p.electrode_tau_s)
+        self.reading = self.model_ph + (self.reading - self.model_ph) * a
+
+    def correct(self, ph: float, dt: float) -> None:
+        """Move the estimate toward what the electrode reads."""
+        p = self.p
+        innovation = ph - self.reading
+        slope = titration_slope(self.reading, 1.0, self.alpha, self.k1, self.k2, self.carbonate)  # mol/L per pH
+        dx = innovation * slope
+        g = min(dt / p.observer_time_s, 1.0)
+        self.x += g * dx
+        self.reading += g * innovation
+        self.d += g * dx / p.disturbance_time_s
+
+    def share_for(self, setpoint: float, total_flow: float, feeds: tuple[float, float, float]) -> float:
+        """The base share of ``total_flow`` that moves x toward excess_base(setpoint) at the law's time constant."""
+        p = self.p
+        c1, c2, _ = feeds
+        x_sp = excess_base(setpoint, self.alpha, self.k1, self.k2, self.carbonate)
+        rate = (x_sp - self.x) / p.closed_loop_time_s - self.d  # what the inflow must do to x, mol/L/s
+        per_s = total_flow / p.flow_time_unit_s / p.tank_volume  # 1/s
+        x_acid, x_base = -2.0 * c1, c2
+        # rate = per_s·((1 − s)·x_acid + s·x_base − x), solved for s
+        return (rate / per_s + self.x - x_acid) / (x_base - x_acid)
