@@ -25,6 +25,7 @@ import numpy as np
 
 from phplc.log.reader import is_finished, iter_messages
 from phplc.ops.service import Service
+from phplc.tools.experiment import FeedStep, events_toml, feed_step_event, feed_steps
 from plant_emulator.params import PlantParams
 
 from .conftest import controller_config
@@ -43,8 +44,6 @@ NOMINAL = {
     "base": PlantParams.default().base_line.feed_concentration_mol_l,
 }
 
-Event = tuple[float, str, float]  # (plant time s, line, percent of nominal)
-
 
 def rss_bytes() -> int:
     """Resident set size of this process, from /proc/self/statm (pages)."""
@@ -52,26 +51,7 @@ def rss_bytes() -> int:
         return int(f.read().split()[1]) * PAGE
 
 
-def feed_steps(rng: np.random.Generator, duration_s: float) -> list[Event]:
-    """A feed concentration step every 2–5 min on a random line, uniform in ±STEP_PERCENT of nominal."""
-    events: list[Event] = []
-    t = 0.0
-    while (t := t + float(rng.uniform(120.0, 300.0))) < duration_s:
-        events.append(
-            (round(t, 1), "acid" if rng.random() < 0.5 else "base", round(rng.uniform(-1, 1) * STEP_PERCENT, 2))
-        )
-    return events
-
-
-def scenario_toml(events: list[Event]) -> str:
-    lines = ['name = "soak"', 'description = "seeded random feed concentration steps"']
-    for t, line, percent in events:
-        lines += ["", "[[event]]", f"at_s = {t}", 'action = "feed_step_percent"', f'line = "{line}"']
-        lines.append(f"percent = {percent}")
-    return "\n".join(lines) + "\n"
-
-
-def stoichiometric_shares(events: list[Event]) -> list[float]:
+def stoichiometric_shares(events: list[FeedStep]) -> list[float]:
     """Base share at stoichiometry (F2·C2 = 2·F1·C1, sulfuric acid is diprotic) before and after each event."""
     conc = dict(NOMINAL)
     shares = [2 * conc["acid"] / (2 * conc["acid"] + conc["base"])]
@@ -122,9 +102,9 @@ class SoakStats:
 
 
 def test_soak_lockstep_noise_and_feed_steps_at_setpoint_7(tmp_path: Path, record_property: Any) -> None:
-    events = feed_steps(np.random.default_rng(SEED), SOAK_S)
+    events = feed_steps(np.random.default_rng(SEED), SOAK_S, percent=STEP_PERCENT)
     scenario = tmp_path / "soak.toml"
-    scenario.write_text(scenario_toml(events))
+    scenario.write_text(events_toml("soak", "seeded random feed concentration steps", map(feed_step_event, events)))
     sets = [f"--set={k}={v}" for k, v in OPERATING_POINT.items()]
     emu = EmulatorProcess("--lockstep", "--seed", str(SEED), "--scenario", str(scenario), *sets)
     port = emu.start()

@@ -1,4 +1,4 @@
-"""``phplc experiment``: argument parsing and the console table of one of the paper's experiments."""
+"""``phplc experiment``: argument parsing and the console table of one experiment; ``--index`` tabulates them."""
 
 from __future__ import annotations
 
@@ -8,24 +8,37 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError
-from ..tools.experiment import fmt, run_experiment
+from ..tools.experiment import fmt, fmt_met, publish, run_experiment, scenario_names, write_index
 from .common import report_config_error
 
 
 def add_parser(sub: Any) -> None:
     p: argparse.ArgumentParser = sub.add_parser(
-        "experiment", help="run one of the paper's experiments against the emulator (HIL, lockstep)"
+        "experiment", help="run one of the experiments against the emulator (HIL, lockstep)"
     )
     p.add_argument(
-        "name", help="scenario name under config/experiments/ (step, square, compare, disturbance) or a path"
+        "name",
+        nargs="?",
+        help=f"scenario name under config/experiments/ ({', '.join(scenario_names())}) or a path",
     )
-    p.add_argument("--out", required=True, help="output directory: MCAP logs, metrics.json, plot.png, report.md")
+    p.add_argument("--out", help="output directory: MCAP logs, metrics.json, plot.png, report.md")
     p.add_argument("--strategy", choices=["hybrid", "fuzzy", "pid"], help="run only this strategy")
     p.add_argument("--seed", type=int, help="emulator noise seed (default: the scenario's)")
     p.add_argument("--short", action="store_true", help="the shortened (CI) version")
-    p.add_argument("--plant", default="pilot", help="the emulated plant: pilot (default), pilot-ideal, or a plant file")
+    p.add_argument(
+        "--plant",
+        help="the emulated plant: pilot, pilot-ideal, henson-seborg or a plant file (default: the scenario's plant)",
+    )
     p.add_argument(
         "--config", help="base controller config (default: the plant's, e.g. config/emulator.toml for pilot)"
+    )
+    p.add_argument(
+        "--publish", metavar="DOCS", help="also copy the report, metrics and plot to DOCS/<plant>/<name>.{md,json,png}"
+    )
+    p.add_argument(
+        "--index",
+        metavar="DOCS",
+        help="run nothing: write DOCS/README.md, the table of every target of DOCS/<plant>/<name>.json",
     )
     p.set_defaults(func=_cmd)
 
@@ -33,6 +46,15 @@ def add_parser(sub: Any) -> None:
 def _cmd(args: argparse.Namespace) -> int:
     import structlog
 
+    if args.index:
+        if args.name:
+            print("phplc experiment: --index runs nothing; give it no scenario name", file=sys.stderr)
+            return 2
+        print(f"written: {write_index(Path(args.index))}")
+        return 0
+    if not args.name or not args.out:
+        print("phplc experiment: a scenario name and --out DIR are required (or --index DOCS)", file=sys.stderr)
+        return 2
     structlog.configure(
         wrapper_class=structlog.make_filtering_bound_logger(30), logger_factory=structlog.PrintLoggerFactory(sys.stderr)
     )
@@ -50,7 +72,8 @@ def _cmd(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         return report_config_error(exc)
     for r in doc["targets"]:
-        state = "met" if r["met"] else "MISSED"
-        print(f"{r['label']:55} {fmt(r['measured']):>10} {r['op']} {r['value']:g}  {state}")
-    print(f"written: {args.out}/metrics.json, plot.png, report.md")
+        print(f"{r['label']:55} {fmt(r['measured']):>10} {r['op']} {r['value']:g}  {fmt_met(r).replace('**', '')}")
+    print(f"written: {args.out}/metrics.json, plot.png, report.md (plant {doc['plant']})")
+    if args.publish:
+        print(f"published: {publish(Path(args.out), Path(args.publish))}")
     return 0
