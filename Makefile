@@ -54,14 +54,14 @@ ph7-study: $(STAMP)
 control-study: $(STAMP)
 	$(BIN)/python bench/control_study.py
 
-## The paper's experiments at full length; plots and reports into docs/experiments/.
+## Every scenario of config/experiments/ at full length, each on its own plant: reports, metrics and plots into
+## docs/experiments/<plant>/<name>.{md,json,png}, and the table of every target in docs/experiments/README.md.
+EXPERIMENTS := $(basename $(notdir $(wildcard config/experiments/*.toml)))
 experiments: $(STAMP)
-	for e in step square compare disturbance; do \
-	  $(BIN)/phplc experiment $$e --out build/experiments/$$e || exit 1; \
-	  mkdir -p docs/experiments; cp build/experiments/$$e/plot.png docs/experiments/$$e.png; \
-	  cp build/experiments/$$e/report.md docs/experiments/$$e.md; \
-	  cp build/experiments/$$e/metrics.json docs/experiments/$$e.json; \
+	for e in $(EXPERIMENTS); do \
+	  $(BIN)/phplc experiment $$e --out build/experiments/$$e --publish docs/experiments || exit 1; \
 	done
+	$(BIN)/phplc experiment --index docs/experiments
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
