@@ -188,7 +188,7 @@ def test_publish_and_index(tmp_path: Path) -> None:
     out, docs = tmp_path / "out", tmp_path / "docs"
     out.mkdir()
     targets = [
-        Target(metric="h.a", op="<=", value=1.0, label="a small"),
+        Target(metric="h.a", op="<=", value=1.0, label="|a| small"),
         Target(metric="h.b", op=">=", value=90.0, label="b large"),
     ]
     doc = {
@@ -206,7 +206,7 @@ def test_publish_and_index(tmp_path: Path) -> None:
     proc = cli("--index", str(docs))
     assert proc.returncode == 0, proc.stderr
     index = (docs / "README.md").read_text()
-    assert "| henson-seborg | [demo](henson-seborg/demo.md) | a small | <= 1 | 0.5 | yes |" in index
+    assert "| henson-seborg | [demo](henson-seborg/demo.md) | \\|a\\| small | <= 1 | 0.5 | yes |" in index
     assert "| henson-seborg | [demo](henson-seborg/demo.md) | b large | >= 90 | 80 | **no** (by 10) |" in index
     assert "1 of 2 targets met." in index
     assert index == write_index(docs).read_text()  # generated: the same again

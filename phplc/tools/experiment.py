@@ -485,6 +485,11 @@ def fmt(v: Any) -> str:
     return str(v)
 
 
+def cell(text: str) -> str:
+    """Text for a markdown table cell (a ``|`` would end the cell)."""
+    return text.replace("|", "\\|")
+
+
 def fmt_met(result: Mapping[str, Any]) -> str:
     """A target's verdict: yes, or no with the amount it is missed by, or not in this run."""
     if result["met"] is None:
@@ -514,7 +519,12 @@ def _variant_tables(
 
 
 def report(
-    scenario: Scenario, metrics: Mapping[str, Any], results: Sequence[Mapping[str, Any]], short: bool, plant: str
+    scenario: Scenario,
+    metrics: Mapping[str, Any],
+    results: Sequence[Mapping[str, Any]],
+    short: bool,
+    plant: str,
+    acid_written: bool = True,
 ) -> str:
     band, rband = scenario.settle_band_ph, scenario.recovery_band
     lines = [f"# Experiment `{scenario.name}` on `{plant}`", "", scenario.description, ""]
@@ -533,7 +543,8 @@ def report(
     ]
     for r in results:
         lines.append(
-            f"| {r['label']} | {fmt(r['measured'])} | {r['op']} {r['value']:g} | {r['paper']} | {fmt_met(r)} |"
+            f"| {cell(r['label'])} | {fmt(r['measured'])} | {r['op']} {r['value']:g} | {cell(r['paper'])} | "
+            f"{fmt_met(r)} |"
         )
     lines += [
         "",
@@ -586,6 +597,12 @@ def report(
                 "ph7-study): the flow meters' noise, passed on by the flow loops, moves the delivered base share ~50× "
                 "more than the pH 7 ± 0.2 band is wide; with 10× quieter meters the same controller holds it."
             )
+        if not acid_written:
+            lines[-1] += (
+                " On this plant the controller config binds no acid output: the strategy's acid output is computed "
+                "but not written (the plot's 'not written' trace), so only what it does with the base output moves "
+                "the plant."
+            )
         lines.append("")
         for r in missed:
             by = "no value within the run" if r["missed_by"] is None else f"missed by {fmt(r['missed_by'])}"
@@ -632,7 +649,7 @@ def write_index(docs: Path) -> Path:
             met += r["met"] is True
             absent += r["met"] is None
             lines.append(
-                f"| {plant_label(doc['plant'])} | {link}{short} | {r['label']} | {r['op']} {r['value']:g} | "
+                f"| {plant_label(doc['plant'])} | {link}{short} | {cell(r['label'])} | {r['op']} {r['value']:g} | "
                 f"{fmt(r['measured'])} | {fmt_met(r)} |"
             )
     lines += ["", f"{met} of {total} targets met" + (f", {absent} not in their run." if absent else "."), ""]
@@ -718,8 +735,10 @@ def run_experiment(
     (out / "metrics.json").write_text(json.dumps(doc, indent=2, allow_nan=False, default=_none) + "\n")
     units = {tag.name: tag.units for tag in base.tags}.get(base.bindings.base_flow, "")
     title = f"{scenario.name} ({plant_label(plant)}): {scenario.description}"
-    plot(runs, out / "plot.png", title, units, acid_written=base.bindings.acid_valve is not None)
-    (out / "report.md").write_text(report(scenario, metrics, results, short, plant), encoding="utf-8")
+    acid_written = base.bindings.acid_valve is not None
+    plot(runs, out / "plot.png", title, units, acid_written=acid_written)
+    text = report(scenario, metrics, results, short, plant, acid_written)
+    (out / "report.md").write_text(text, encoding="utf-8")
     return doc
 
 
