@@ -44,17 +44,33 @@ SCHEDULE = [{"at_s": 300.0, "ph": 10.0}, {"at_s": 600.0, "ph": 7.0}]
 CONFIGS = {"pilot": "emulator.toml", "pilot-ideal": "pilot-ideal.toml"}
 
 
+#: The trim structure with the valves' lag led (48 s, the opening lag autotune measures), the trim integrating in
+#: 100 s against what the meters should read 13 s after a move (their 10 s damping and the line's 2.9 s dead time).
+TRIM_TUNED = {
+    "structure": "trim",
+    "valve_lead_s": 48.0,
+    "valve_lead_lag_s": 5.0,
+    "trim_ti_s": 100.0,
+    "trim_meter_lag_s": 13.0,
+}
+
 #: name → controller patch on top of the plant's shipped config, or another shipped config file
 VARIANTS: dict[str, dict[str, Any] | str] = {
     "hybrid, pid (shipped)": {},
     "hybrid, trim": {"flow_loops": {"structure": "trim"}},
     "hybrid, trim + valve lead 48 s": {"flow_loops": {"structure": "trim", "valve_lead_s": 48.0}},
+    "hybrid, trim + lead + meter lag 13 s": {"flow_loops": TRIM_TUNED},
     "hybrid, direct": {"flow_loops": {"structure": "direct"}},
     "fuzzy-only": {"strategy": {"kind": "fuzzy"}},
     "pid strategy": {"strategy": {"kind": "pid"}},
     "hybrid, pid, belief −50 %": {"strategy": {"hybrid": {"base_carbonate_per_naoh": 0.0095}}},
     "hybrid, pid, belief +50 %": {"strategy": {"hybrid": {"base_carbonate_per_naoh": 0.0285}}},
     "hybrid, pid, no carbonate model": {"strategy": {"hybrid": {"base_carbonate_per_naoh": 0.0}}},
+    "hybrid, pid, no feedforward": {"strategy": {"feedforward": {"enabled": False}}},
+    "model, pid": {"strategy": {"kind": "model"}},
+    "model, trim + lead + meter lag 13 s": {"strategy": {"kind": "model"}, "flow_loops": TRIM_TUNED},
+    "model, pid, belief −50 %": {"strategy": {"kind": "model", "hybrid": {"base_carbonate_per_naoh": 0.0095}}},
+    "model, pid, belief +50 %": {"strategy": {"kind": "model", "hybrid": {"base_carbonate_per_naoh": 0.0285}}},
     "hybrid, pid, paper's settings": "pilot-ideal.toml",
 }
 
