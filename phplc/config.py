@@ -378,6 +378,12 @@ class HybridConfig(Model):
         description="start from the plant as it is: valves at their stem readbacks, the share at the measured one "
         "(false: from initial_base_share, the behaviour of logs recorded before this option)",
     )
+    wild_acid: bool = Field(
+        False,
+        description="the acid stream is a disturbance, not a manipulated input (no acid output written: the "
+        "Henson–Seborg benchmark): the acid flow setpoint is the measured acid flow and the base flow setpoint "
+        "share/(1 − share) times it (ratio control), and only the base flow is checked against its setpoint",
+    )
     trim_hold_flow_error: float = Field(
         0.05,
         gt=0,

@@ -76,8 +76,8 @@ def test_square(tmp_path: Path) -> None:
 def test_compare_runs_every_strategy_on_one_seed(tmp_path: Path) -> None:
     doc = run("compare", tmp_path)
     metrics = doc["metrics"]
-    assert set(metrics) == {"hybrid", "fuzzy", "pid", "ratios"}
-    assert metrics["hybrid"]["scans"] == metrics["fuzzy"]["scans"] == metrics["pid"]["scans"] == 7000
+    assert set(metrics) == {"hybrid", "fuzzy", "pid", "model", "ratios"}
+    assert {metrics[k]["scans"] for k in ("hybrid", "fuzzy", "pid", "model")} == {7000}
     assert metrics["ratios"]["iae_hybrid_over_fuzzy"] == pytest.approx(
         metrics["hybrid"]["iae"] / metrics["fuzzy"]["iae"]
     )

@@ -90,6 +90,7 @@ class HybridParams:
     trim_slope_ph: float | None
     trim_arm_s: float
     bumpless_start: bool
+    wild_acid: bool
     trim_hold_flow_error: float
     valve_open_acid_pct_per_flow: float
     valve_open_base_pct_per_flow: float
@@ -494,16 +495,22 @@ class Strategy:
         if self.hybrid.bumpless_start and math.isfinite(total) and total > 0.05 * self.hybrid.total_flow:
             self.outer.start_at(min(max(x.base_flow / total, self.hybrid.share_min), self.hybrid.share_max))
 
+    def _flow_setpoints(self, share: float, acid_flow: float) -> tuple[float, float]:
+        """(acid, base) flow setpoints for ``share``: of the total flow, or, with a wild acid stream, in ratio to the
+        measured acid flow (the nominal total while that reading is bad)."""
+        h = self.hybrid
+        if h.wild_acid and math.isfinite(acid_flow):
+            return acid_flow, share / (1.0 - share) * max(acid_flow, 0.0)
+        return (1.0 - share) * h.total_flow, share * h.total_flow
+
     def _flows_off_setpoint(self, x: ProcessInputs) -> bool:
         """Whether last scan's flow setpoints are not being met (so the outer loop must not integrate)."""
         if not self._meets_setpoints:
             return False
         tol = self.hybrid.trim_hold_flow_error
-        f_tot = self.hybrid.total_flow
-        acid_sp, base_sp = (1.0 - self._share) * f_tot, self._share * f_tot
-        return not (
-            abs(x.acid_flow - acid_sp) <= tol * self.acid_range and abs(x.base_flow - base_sp) <= tol * self.base_range
-        )
+        acid_sp, base_sp = self._flow_setpoints(self._share, x.acid_flow)
+        base_ok = abs(x.base_flow - base_sp) <= tol * self.base_range
+        return not (base_ok and (self.hybrid.wild_acid or abs(x.acid_flow - acid_sp) <= tol * self.acid_range))
 
     def step(
         self, x: ProcessInputs, setpoint: float, dt: float, applied: tuple[float, float] | None = None
@@ -557,8 +564,7 @@ class Strategy:
             out = self.outer.step(ox, dt)
             self._share, u, ph_out = out.share, out.fuzzy_output, out.ph_pid
         share = self._share
-        f_tot = h.total_flow
-        acid_sp, base_sp = (1.0 - share) * f_tot, share * f_tot
+        acid_sp, base_sp = self._flow_setpoints(share, x.acid_flow)
 
         if holding and self._open_loop:
             inner = InnerOutput(self._valves[0], self._valves[1], None, None, True)
