@@ -327,3 +327,20 @@ def test_make_run_starts_at_the_operating_point_without_a_bump(tmp_path: Path) -
     assert 0.24 < first["acid_valve"] / 100.0 < 0.26 and 0.49 < first["base_valve"] / 100.0 < 0.51
     ph = [s["x"]["ph"] for s in scans if s["t"] <= 30.0]
     assert max(abs(p - 7.0) for p in ph) <= 0.2, (min(ph), max(ph))
+
+
+def test_make_run_is_experiment_one_and_ends_with_its_verdict(tmp_path: Path) -> None:
+    """The whole of ``make run`` (900 s of plant time): it ends with experiment 1's verdict table, every target
+    measured on its own log, and on the shipped pilot config every one of them met."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "phplc.demo", "--log-dir", str(tmp_path / "logs")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    verdict = proc.stdout.split("demo: verdict", 1)[1].splitlines()[1:]
+    labels = [line.split("  ")[1] for line in verdict]
+    assert any("step up 7→10" in x for x in labels) and any("hold at 7" in x for x in labels)
+    assert len(verdict) == 5 and all(line.rstrip().endswith("yes") for line in verdict), verdict

@@ -2,7 +2,9 @@
 
 Starts ``plant-emulator serve --lockstep`` as its own process on a free loopback port (the plant at its operating
 point), runs ``phplc run`` (the real CLI) against it with config/emulator.toml for the paper's experiment-1
-setpoints (7, a step to 10 at 300 s and back to 7 at 600 s, 900 s of plant time), then prints a summary of the log.
+setpoints (7, a step to 10 at 300 s and back to 7 at 600 s, 900 s of plant time), then prints a summary of the log
+and the verdict: experiment 1's targets (config/experiments/step.toml, scored as ``phplc experiment step`` scores
+them) and the hold at 7 (≥ 99 % of 200–300 s and 700–900 s within ±0.2), each measured on this run's log.
 """
 
 from __future__ import annotations
@@ -14,12 +16,37 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from plant_emulator.process import EmulatorProcess
 from plant_emulator.resources import config_path
 
 from ..log.reader import iter_messages
 from ..log.topics import SCAN_TOPIC
+from .experiment import VariantRun, evaluate, fmt, fmt_met, load_scenario, run_metrics
+
+HOLD_WINDOWS = ((200.0, 300.0), (700.0, 900.0))
+HOLD_TARGET = 0.99  # share of the hold windows within ±0.2 of 7
+
+
+def verdict(log: Path, scans: list[dict[str, Any]], wall_s: float) -> list[tuple[str, str, str, str]]:
+    """(target, measured, bound, met) rows: experiment 1's targets on this run, then the hold at 7."""
+    scenario, _ = load_scenario("step")
+    metrics = {"hybrid": run_metrics(VariantRun("hybrid", log, scans, [], wall_s), scenario, [])}
+    rows = [
+        (r["label"], fmt(r["measured"]), f"{r['op']} {r['value']:g}", fmt_met(r))
+        for r in evaluate(scenario.targets, metrics)
+    ]
+    held = [
+        abs(s["x"]["ph"] - 7.0) <= 0.2
+        for s in scans
+        if any(a <= s["t"] < b for a, b in HOLD_WINDOWS) and s["x"].get("ph") is not None
+    ]
+    if held:
+        share = sum(held) / len(held)
+        met = "yes" if share >= HOLD_TARGET else f"**no** (by {HOLD_TARGET - share:.3g})"
+        rows.append(("hold at 7: share of 200–300 s and 700–900 s within ±0.2", f"{share:.3f}", ">= 0.99", met))
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,6 +115,11 @@ def main(argv: list[str] | None = None) -> int:
                     f" min {min(tail):5.2f}, max {max(tail):5.2f}"
                 )
         print(f"  final pH {ph[-1]:.2f}; replay with: .venv/bin/phplc replay {new[-1]} --summary")
+        rows = verdict(new[-1], scans, wall)
+        width = max(len(r[0]) for r in rows)
+        print("demo: verdict, experiment 1 (the paper's targets and the control issue's)")
+        for label, measured, bound, met in rows:
+            print(f"  {label:{width}}  {measured:>8}  {bound:>8}  {met.replace('**', '')}")
         return 0
     finally:
         emulator.close()
