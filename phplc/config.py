@@ -426,6 +426,17 @@ class FeedforwardConfig(Model):
     filter_s: float = Field(
         20.0, gt=0, description="low-pass time constant of the concentration estimates (filters the cells' noise)"
     )
+    step_threshold: float = Field(
+        0.0,
+        ge=0,
+        lt=1,
+        description="a change of a filtered estimate by more than this fraction of the held one is a new batch: the "
+        "held estimate the share is computed from jumps to it; smaller changes are followed through settle_s "
+        "(0: the share from the filtered estimates)",
+    )
+    settle_s: float = Field(
+        20.0, gt=0, description="time constant the held estimates follow changes below step_threshold with, s"
+    )
     lead_s: float = Field(
         0.0,
         ge=0,
@@ -440,6 +451,8 @@ class FeedforwardConfig(Model):
             self.acid_cell.to_params(),
             self.base_cell.to_params(),
             self.filter_s,
+            self.step_threshold,
+            self.settle_s,
             self.lead_s,
             self.lag_s,
         )

@@ -198,6 +198,26 @@ def test_feedforward_filters_and_holds_through_bad_readings() -> None:
     assert empty.step(0.0, kappa(0.05, "naoh"), DT)[2] == 0.0  # an acid tank of water needs no base
 
 
+def test_feedforward_batch_gate_keeps_noise_out_and_lets_a_new_batch_in() -> None:
+    """With ``step_threshold``: a noisy cell moves the held estimate far less than the filtered one, and a new
+    batch (+5 %) is taken within the filter's time, not the slow one's."""
+    rng = np.random.default_rng(7)
+    gated = Feedforward(FeedforwardConfig(enabled=True, filter_s=1.0, step_threshold=0.003).to_params())
+    plain = Feedforward(FeedforwardConfig(enabled=True, filter_s=1.0).to_params())
+    base = kappa(0.052, "naoh")
+    moves = {id(gated): 0.0, id(plain): 0.0}
+    last: dict[int, float] = {}
+    for _ in range(3000):
+        acid = kappa(0.052, "h2so4") + rng.normal(0.0, 0.05)  # the emulator's cell noise, mS/cm
+        for ff in (gated, plain):
+            share = ff.step(acid, base, DT)[2]
+            moves[id(ff)] += abs(share - last.get(id(ff), share))
+            last[id(ff)] = share
+    assert moves[id(gated)] < 0.1 * moves[id(plain)]
+    steps = [gated.step(kappa(0.052 * 1.05, "h2so4"), base, DT)[0] for _ in range(50)]  # a 5 % stronger batch
+    assert steps[-1] == pytest.approx(0.052 * 1.05, rel=0.01)  # taken within 5 s (settle_s alone: 20 s)
+
+
 def test_strategy_uses_the_feedforward_share_and_concentrations() -> None:
     s = strategy("hybrid")
     h = s.hybrid

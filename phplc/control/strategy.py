@@ -112,6 +112,8 @@ class FeedforwardParams:
     acid_cell: ConductivityCellParams
     base_cell: ConductivityCellParams
     filter_s: float
+    step_threshold: float
+    settle_s: float
     lead_s: float
     lag_s: float
 
@@ -154,29 +156,47 @@ def kohlrausch_concentration(cell: ConductivityCellParams, kappa: float) -> floa
 class Feedforward:
     """Estimates feed concentrations from the tank conductivities and the stoichiometric base share.
 
+    Each estimate is the cell's reading through Kohlrausch's law, low-passed by ``filter_s``. With
+    ``step_threshold`` set, the share is computed from a held estimate instead: it jumps to the filtered one when
+    that differs by more than the threshold (a new batch of reagent) and otherwise follows it through ``settle_s``,
+    so the cells' noise reaches the valves only as slowly as ``settle_s`` lets it while a new batch still acts within
+    the cell's damping and ``filter_s``.
+
     The share passes a lead–lag (``lead_s``/``lag_s``): a feed change enters the tank at once, but the cells see it
     through their damping and the flows follow through the flow loops, so a static feedforward is always late; the
     lead cancels the cells' damping (the instrument's figure), and the flows catch up sooner.
     """
 
-    __slots__ = ("_acid", "_base", "_dynamics", "cfg")
+    __slots__ = ("_dynamics", "_filtered", "_held", "cfg")
 
     def __init__(self, cfg: FeedforwardParams) -> None:
         self.cfg = cfg
-        self._acid = NAN
-        self._base = NAN
+        self._filtered = [NAN, NAN]  # acid, base: the filtered estimates
+        self._held = [NAN, NAN]  # and the held ones the share is computed from (step_threshold > 0)
         self._dynamics = LeadLag(cfg.lead_s, cfg.lag_s)
+
+    @property
+    def estimates(self) -> tuple[float, float]:
+        """(acid, base) concentrations the share is computed from, mol/L (NaN: none yet)."""
+        used = self._held if self.cfg.step_threshold > 0.0 else self._filtered
+        return used[0], used[1]
 
     def step(self, acid_kappa: float, base_kappa: float, dt: float) -> tuple[float, float, float]:
         """(acid conc, base conc, stoichiometric base share); NaN share if either estimate is unavailable."""
-        k = 1.0 - math.exp(-dt / self.cfg.filter_s)
-        c1 = kohlrausch_concentration(self.cfg.acid_cell, acid_kappa)
-        c2 = kohlrausch_concentration(self.cfg.base_cell, base_kappa)
-        if math.isfinite(c1):
-            self._acid = c1 if math.isnan(self._acid) else self._acid + k * (c1 - self._acid)
-        if math.isfinite(c2):
-            self._base = c2 if math.isnan(self._base) else self._base + k * (c2 - self._base)
-        c1, c2 = self._acid, self._base
+        cfg = self.cfg
+        k = 1.0 - math.exp(-dt / cfg.filter_s)
+        ks = 1.0 - math.exp(-dt / cfg.settle_s)
+        for i, (cell, kappa) in enumerate(((cfg.acid_cell, acid_kappa), (cfg.base_cell, base_kappa))):
+            c = kohlrausch_concentration(cell, kappa)
+            if not math.isfinite(c):
+                continue
+            f = self._filtered[i]
+            f = self._filtered[i] = c if math.isnan(f) else f + k * (c - f)
+            if cfg.step_threshold > 0.0:
+                h = self._held[i]
+                jump = math.isnan(h) or abs(f - h) > cfg.step_threshold * abs(h)
+                self._held[i] = f if jump else h + ks * (f - h)
+        c1, c2 = self.estimates
         if not (math.isfinite(c1) and math.isfinite(c2)) or c1 + c2 <= 0.0 or 2.0 * c1 + c2 <= 0.0:
             return c1, c2, NAN
         # H2SO4 is diprotic: stoichiometry F2·C2 = 2·F1·C1 with F1 + F2 fixed.
