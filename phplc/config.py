@@ -484,7 +484,7 @@ class ModelConfig(Model):
         10.0, gt=0, description="the observer pulls its tank estimate onto the measured pH within this, s"
     )
     disturbance_time_s: float = Field(
-        200.0,
+        50.0,
         gt=0,
         description="and learns a steady disturbance (a feed off its estimate, an unknown buffer) within this, s: "
         "the strategy's integral action",
