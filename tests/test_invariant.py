@@ -79,9 +79,14 @@ class Tank:
     def step(self, share: float, dt: float) -> tuple[float, float]:
         f1, f2 = (1 - share) * TOTAL, share * TOTAL
         k = math.exp(-TOTAL / 60.0 * dt / PARAMS.tank_volume)
-        self.x = (f2 * self.c2 - 2 * f1 * self.c1) / TOTAL + (self.x - (f2 * self.c2 - 2 * f1 * self.c1) / TOTAL) * k
-        self.alpha = f1 * self.c1 / TOTAL + (self.alpha - f1 * self.c1 / TOTAL) * k
-        self.carb = f2 * self.c2 * self.co2 / TOTAL + (self.carb - f2 * self.c2 * self.co2 / TOTAL) * k
+        x_in, a_in, c_in = (
+            (f2 * self.c2 - 2 * f1 * self.c1) / TOTAL,
+            f1 * self.c1 / TOTAL,
+            f2 * self.c2 * self.co2 / TOTAL,
+        )
+        self.x = x_in + (self.x - x_in) * k
+        self.alpha = a_in + (self.alpha - a_in) * k
+        self.carb = c_in + (self.carb - c_in) * k
         self.ph = ph_at_excess(self.x, self.alpha, self.carb, K1, K2, self.ph)
         self.reading = self.ph + (self.reading - self.ph) * math.exp(-dt / PARAMS.electrode_tau_s)
         return f1, f2

@@ -185,14 +185,15 @@ class Feedforward:
         """(acid conc, base conc, stoichiometric base share); NaN share if either estimate is unavailable."""
         cfg = self.cfg
         k = 1.0 - math.exp(-dt / cfg.filter_s)
-        ks = 1.0 - math.exp(-dt / cfg.settle_s)
+        gated = cfg.step_threshold > 0.0
+        ks = 1.0 - math.exp(-dt / cfg.settle_s) if gated else 0.0
         for i, (cell, kappa) in enumerate(((cfg.acid_cell, acid_kappa), (cfg.base_cell, base_kappa))):
             c = kohlrausch_concentration(cell, kappa)
             if not math.isfinite(c):
                 continue
             f = self._filtered[i]
             f = self._filtered[i] = c if math.isnan(f) else f + k * (c - f)
-            if cfg.step_threshold > 0.0:
+            if gated:
                 h = self._held[i]
                 jump = math.isnan(h) or abs(f - h) > cfg.step_threshold * abs(h)
                 self._held[i] = f if jump else h + ks * (f - h)
@@ -331,7 +332,8 @@ class OuterInputs:
     flows_off: bool  # last scan's flow setpoints are not being met (the cascade's reset windup)
     acid_flow: float  # the measured flows (NaN: bad), for a kind with a model of the tank
     base_flow: float
-    acid_feed: float  # C1, mol/L of H2SO4 (measured with feedforward on): the base feed's NaOH is E − 2·C1
+    acid_feed: float  # C1, mol/L of H2SO4 (measured with feedforward on)
+    base_feed: float  # C2, mol/L of NaOH: E − 2·C1
 
 
 @per_scan
@@ -442,7 +444,7 @@ class ModelOuter:
         self._start_share = share
 
     def step(self, x: OuterInputs, dt: float) -> OuterOutput:
-        feeds = (x.acid_feed, max(x.excess_per_share - 2.0 * x.acid_feed, 0.0), self.co2_per_naoh)
+        feeds = (x.acid_feed, x.base_feed, self.co2_per_naoh)
         obs = self.observer
         if not obs.started:
             # The tank taken as settled at the measured pH and the share it runs at (or starts from).
@@ -558,7 +560,8 @@ class Strategy:
         # The tank's total sulfate near the operating point: the acid's share of the flow times its concentration.
         sulfate = (1.0 - base) * acid_conc
         # And its carbonate: the base's share times the base feed's strength (E − 2·C1) times its CO2 per NaOH.
-        carbonate = base * max(excess_per_share - 2.0 * acid_conc, 0.0) * h.base_carbonate_per_naoh
+        base_conc = max(excess_per_share - 2.0 * acid_conc, 0.0)
+        carbonate = base * base_conc * h.base_carbonate_per_naoh
 
         u = NAN
         ph_out: PidOutput | None = None
@@ -580,6 +583,7 @@ class Strategy:
                 x.acid_flow,
                 x.base_flow,
                 acid_conc,
+                base_conc,
             )
             out = self.outer.step(ox, dt)
             self._share, u, ph_out = out.share, out.fuzzy_output, out.ph_pid
