@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test test-fast lint typecheck check bench bench-smoke ph7-study control-study experiments clean
+.PHONY: setup run test test-fast lint typecheck check bench bench-smoke ph7-study control-study feed-step-bound experiments clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -45,6 +45,7 @@ bench-smoke: $(STAMP)
 	$(BIN)/python bench/run.py --quick
 	$(BIN)/python bench/ph7_study.py --quick
 	$(BIN)/python bench/control_study.py --quick
+	$(BIN)/python bench/feed_step_bound.py --quick
 
 ## What holds pH 7 ± 0.2 and what does not: controller and plant variants, table and bench/ph7-study.json.
 ph7-study: $(STAMP)
@@ -53,6 +54,11 @@ ph7-study: $(STAMP)
 ## Strategies × inner structures × plants × seeds on experiment 1: table and bench/control-study.json.
 control-study: $(STAMP)
 	$(BIN)/python bench/control_study.py
+
+## The least time any controller can keep the pH outside 7 ± 1 after the disturbance experiment's feed steps
+## (an oracle driving the valves to their stops): bench/feed-step-bound.json.
+feed-step-bound: $(STAMP)
+	$(BIN)/python bench/feed_step_bound.py
 
 ## Every scenario of config/experiments/ at full length, each on its own plant: reports, metrics and plots into
 ## docs/experiments/<plant>/<name>.{md,json,png}, and the table of every target in docs/experiments/README.md.

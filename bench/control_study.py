@@ -10,8 +10,10 @@ issue for that experiment, each measured on the measured pH:
 - ``down_settle_s``: time after 600 s from which the pH stays within 7 ± 0.2 (≤ 60 s), ``down_under`` (≤ 0.3);
 - ``travel_pct``: valve command travel, both valves, % summed (hybrid ≤ fuzzy-only).
 
-Every variant starts from config/emulator.toml (pilot) or config/pilot-ideal.toml (pilot-ideal); "belief ±50 %"
-rows tell the controller the feed's carbonate 50 % off. Medians over the seeds; JSON to bench/control-study.json.
+Every variant starts from config/emulator.toml (pilot: hybrid, pid flow loops) or config/pilot-ideal-tuned.toml
+(pilot-ideal: hybrid, trim structure with the valve lead, no feedforward); "belief ±50 %" rows tell the controller
+the feed's carbonate 50 % off.
+Medians over the seeds; JSON to bench/control-study.json.
 """
 
 from __future__ import annotations
@@ -41,38 +43,59 @@ from inprocess import scan  # noqa: E402
 DT = 0.1
 DURATION_S = 900.0
 SCHEDULE = [{"at_s": 300.0, "ph": 10.0}, {"at_s": 600.0, "ph": 7.0}]
-CONFIGS = {"pilot": "emulator.toml", "pilot-ideal": "pilot-ideal.toml"}
+CONFIGS = {"pilot": "emulator.toml", "pilot-ideal": "pilot-ideal-tuned.toml"}
 
 
+#: Each row names its structure and sets it in full, so a row means the same on either plant's base config.
+PID = {"structure": "pid"}
+TRIM = {"structure": "trim", "valve_lead_s": 0.0, "trim_ti_s": 300.0, "trim_meter_lag_s": 0.0}
+TRIM_LEAD = {**TRIM, "valve_lead_s": 48.0}
 #: The trim structure with the valves' lag led (48 s, the opening lag autotune measures), the trim integrating in
 #: 100 s against what the meters should read 13 s after a move (their 10 s damping and the line's 2.9 s dead time).
-TRIM_TUNED = {
-    "structure": "trim",
-    "valve_lead_s": 48.0,
-    "valve_lead_lag_s": 5.0,
-    "trim_ti_s": 100.0,
-    "trim_meter_lag_s": 13.0,
-}
+TRIM_TUNED = {**TRIM_LEAD, "valve_lead_lag_s": 5.0, "trim_ti_s": 100.0, "trim_meter_lag_s": 13.0}
+DIRECT = {"structure": "direct"}
+FF_OFF = {"feedforward": {"enabled": False}}
+
+
+def belief(kind: str, co2: float) -> dict[str, Any]:
+    return {"strategy": {"kind": kind, "hybrid": {"base_carbonate_per_naoh": co2}}, "flow_loops": PID}
+
 
 #: name → controller patch on top of the plant's shipped config, or another shipped config file
 VARIANTS: dict[str, dict[str, Any] | str] = {
-    "hybrid, pid (shipped)": {},
-    "hybrid, trim": {"flow_loops": {"structure": "trim"}},
-    "hybrid, trim + valve lead 48 s": {"flow_loops": {"structure": "trim", "valve_lead_s": 48.0}},
+    "shipped config": {},
+    "hybrid, pid": {"flow_loops": PID},
+    "hybrid, pid, every move written": {
+        "flow_loops": PID,
+        "valves": {"acid": {"min_step_pct": 0.0}, "base": {"min_step_pct": 0.0}},
+    },
+    "hybrid, pid, no feedforward": {"flow_loops": PID, "strategy": FF_OFF},
+    "hybrid, trim": {"flow_loops": TRIM},
+    "hybrid, trim + valve lead 48 s": {"flow_loops": TRIM_LEAD},
     "hybrid, trim + lead + meter lag 13 s": {"flow_loops": TRIM_TUNED},
-    "hybrid, direct": {"flow_loops": {"structure": "direct"}},
+    "hybrid, direct": {"flow_loops": DIRECT},
     "fuzzy-only": {"strategy": {"kind": "fuzzy"}},
-    "pid strategy": {"strategy": {"kind": "pid"}},
-    "hybrid, pid, belief −50 %": {"strategy": {"hybrid": {"base_carbonate_per_naoh": 0.0095}}},
-    "hybrid, pid, belief +50 %": {"strategy": {"hybrid": {"base_carbonate_per_naoh": 0.0285}}},
-    "hybrid, pid, no carbonate model": {"strategy": {"hybrid": {"base_carbonate_per_naoh": 0.0}}},
-    "hybrid, pid, no feedforward": {"strategy": {"feedforward": {"enabled": False}}},
-    "model, pid": {"strategy": {"kind": "model"}},
+    "pid strategy": {"strategy": {"kind": "pid"}, "flow_loops": PID},
+    "hybrid, pid, belief −50 %": belief("hybrid", 0.0095),
+    "hybrid, pid, belief +50 %": belief("hybrid", 0.0285),
+    "hybrid, pid, no carbonate model": belief("hybrid", 0.0),
+    "model, pid": {"strategy": {"kind": "model"}, "flow_loops": PID},
     "model, trim + lead + meter lag 13 s": {"strategy": {"kind": "model"}, "flow_loops": TRIM_TUNED},
-    "model, pid, belief −50 %": {"strategy": {"kind": "model", "hybrid": {"base_carbonate_per_naoh": 0.0095}}},
-    "model, pid, belief +50 %": {"strategy": {"kind": "model", "hybrid": {"base_carbonate_per_naoh": 0.0285}}},
+    "model, pid, belief −50 %": belief("model", 0.0095),
+    "model, pid, belief +50 %": belief("model", 0.0285),
     "hybrid, pid, paper's settings": "pilot-ideal.toml",
 }
+
+#: rows about what only the buffered pilot has (its carbonate, its stick-slip valves)
+PILOT_ONLY = {"belief −50 %", "belief +50 %", "no carbonate model", "every move written"}
+#: rows that on the pilot repeat its shipped config
+IDEAL_ONLY = {"hybrid, pid"}
+
+
+def variant_names(plant: str) -> list[str]:
+    if plant == "pilot":
+        return [n for n in VARIANTS if n not in IDEAL_ONLY]
+    return [n for n in VARIANTS if not PILOT_ONLY.intersection(n.split(", "))]
 
 
 def simulate(plant_name: str, variant: dict[str, Any] | str, seed: int, duration_s: float) -> list[tuple[float, ...]]:
@@ -119,8 +142,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     table: dict[str, dict[str, dict[str, float]]] = {}
     t0 = time.monotonic()
     for plant in plants:
-        # the carbonate-belief rows are about the buffered plant; pilot-ideal has none to be told about
-        names = [n for n in VARIANTS if plant == "pilot" or ("belief" not in n and "carbonate" not in n)]
+        names = variant_names(plant)
         variants = {n: VARIANTS[n] for n in names[: 2 if quick else None]}
         for name, variant in variants.items():
             runs = [score(simulate(plant, variant, seed, duration)) for seed in seeds]

@@ -298,6 +298,13 @@ class ValveCompensation(Model):
     min_reversal_pct: float = Field(
         0.0, ge=0, description="reversals of the command smaller than this are left to the play (anti-chatter)"
     )
+    min_step_pct: float = Field(
+        0.0,
+        ge=0,
+        description="the command is held until the loop's output has moved at least this far from what was last "
+        "written (the valve's resolution: smaller moves do not move a stick-slip stem, they only wear the "
+        "actuator); 0 and 100 % always pass",
+    )
 
     def to_params(self) -> ValveCompensationParams:
         return ValveCompensationParams(**self.model_dump())
@@ -351,6 +358,14 @@ class HybridConfig(Model):
     trim_rate: float = Field(
         0.05, ge=0, description="fuzzy velocity trim: pH/s of correction demanded at a fuzzy output of 100"
     )
+    trim_fast_rate: float | None = Field(
+        None,
+        ge=0,
+        description="the trim's rate on a load change: while |pH error| is beyond trim_fast_error, once it has "
+        "stayed inside for trim_arm_s since the last setpoint change (None: trim_rate everywhere); near the "
+        "setpoint a fast integral would only integrate noise, and on an approach it would overshoot",
+    )
+    trim_fast_error: float = Field(0.2, gt=0, description="pH error beyond which trim_fast_rate applies")
     trim_band: float = Field(
         1.0,
         gt=0,

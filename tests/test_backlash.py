@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import pytest
 from hypothesis import given, settings
@@ -79,6 +80,33 @@ def test_reversals_smaller_than_min_reversal_are_left_to_the_play() -> None:
     assert comp.step(50.6) == pytest.approx(49.6) and comp.direction == -1.0  # 0.6 back: reversed
 
 
+def test_moves_smaller_than_min_step_are_held_until_they_add_up() -> None:
+    comp = BacklashCompensator(0.0, min_step=0.4, initial=50.0)
+    assert [comp.step(c) for c in (50.1, 50.3, 49.7, 50.45, 50.5, 50.2)] == [50.0, 50.0, 50.0, 50.45, 50.45, 50.45]
+    assert comp.step(0.2) == 0.2 and comp.step(0.0) == 0.0  # a move to shut is never held back
+    assert comp.step(100.0) == 100.0 and comp.step(99.9) == 100.0
+
+
+def test_min_step_at_the_valves_resolution_keeps_the_stem_where_every_move_would() -> None:
+    """Against the emulator's stick-slip valve: the held commands leave the stem within the resolution of where
+    writing every move leaves it, at a fraction of the command travel."""
+    res = 0.4
+    walk = [50.0 + 3.0 * math.sin(k / 40.0) + 0.3 * math.sin(k * 1.7) for k in range(2000)]
+    stems: dict[float, list[float]] = {}
+    travel: dict[float, float] = {}
+    for step in (0.0, res):
+        valve = Valve(ValveParams(deadband_pct=0.0, resolution_pct=res), command_pct=walk[0])
+        comp = BacklashCompensator(0.0, min_step=step, initial=walk[0])
+        written, stems[step] = [], []
+        for c in walk:
+            written.append(comp.step(c))
+            valve.set_command(written[-1])
+            stems[step].append(valve.target_pct)
+        travel[step] = sum(abs(b - a) for a, b in itertools.pairwise(written))
+    assert max(abs(a - b) for a, b in zip(stems[res], stems[0.0], strict=True)) <= res + 1e-9
+    assert travel[res] < 0.6 * travel[0.0]
+
+
 def test_output_stays_within_limits() -> None:
     comp = BacklashCompensator(5.0, initial=1.0)
     assert comp.step(0.0) == 0.0  # falling: −2.5, clamped
@@ -94,20 +122,23 @@ def test_zero_width_is_the_identity() -> None:
 @settings(max_examples=200, deadline=None)
 @given(
     width=st.floats(0.0, 10.0),
+    min_step=st.sampled_from([0.0, 0.4]),
     history=st.lists(st.floats(0.0, 100.0), min_size=1, max_size=20),
     written=st.floats(0.0, 100.0),
 )
 def test_track_returns_the_command_that_writes_what_was_written(
-    width: float, history: list[float], written: float
+    width: float, min_step: float, history: list[float], written: float
 ) -> None:
-    comp = BacklashCompensator(width, initial=history[0])
+    comp = BacklashCompensator(width, min_step=min_step, initial=history[0])
     for c in history:
         comp.step(c)
     equivalent = comp.track(written)
     assert comp.step(equivalent) == pytest.approx(written, abs=1e-9)
 
 
-@pytest.mark.parametrize("bad", [{"backlash_pct": -1.0}, {"backlash_pct": 60.0}, {"min_reversal_pct": -0.1}])
+@pytest.mark.parametrize(
+    "bad", [{"backlash_pct": -1.0}, {"backlash_pct": 60.0}, {"min_reversal_pct": -0.1}, {"min_step_pct": -0.1}]
+)
 def test_config_errors_name_the_key(bad: dict[str, float]) -> None:
     data = load_config(EMULATOR_TOML).model_dump(mode="json")
     data["valves"]["base"].update(bad)

@@ -22,7 +22,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-@pytest.mark.parametrize("name", ["emulator.toml", "pilot-ideal.toml", "plc-example.toml", "henson-seborg.toml"])
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "config").glob("*.toml")))
 def test_shipped_configs_are_valid(name: str) -> None:
     cfg = load_config(ROOT / "config" / name)
     assert cfg.strategy.kind == "hybrid"
@@ -40,7 +40,12 @@ def test_plc_example_is_realistic() -> None:
 
 @pytest.mark.parametrize(
     ("config_name", "plant"),
-    [("emulator.toml", "pilot"), ("pilot-ideal.toml", "pilot-ideal"), ("henson-seborg.toml", "henson-seborg")],
+    [
+        ("emulator.toml", "pilot"),
+        ("pilot-ideal.toml", "pilot-ideal"),
+        ("pilot-ideal-tuned.toml", "pilot-ideal"),
+        ("henson-seborg.toml", "henson-seborg"),
+    ],
 )
 def test_emulator_config_agrees_with_the_emulator_register_map(config_name: str, plant: str) -> None:
     """The emulator's map (`plant-emulator registers --plant P --json`) is the source of truth for the controller

@@ -41,9 +41,11 @@ def cli(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def run(name: str, out: Path, *extra: str, plant: str | None = "pilot-ideal") -> dict[str, Any]:
-    """The bounds below were measured on pilot-ideal (eqs. 1–10 as printed); on the buffered pilot the targets are
-    the control issue's, reported by ``make experiments``. ``plant`` None: the scenario's own plant."""
-    proc = cli(name, "--out", str(out), "--short", *(() if plant is None else ("--plant", plant)), *extra)
+    """The bounds below were measured on pilot-ideal (eqs. 1–10 as printed) with the paper's controller
+    (config/pilot-ideal.toml); on the buffered pilot the targets are the control issue's, reported by ``make
+    experiments``. ``plant`` None: the scenario's own plant, with its own controller config."""
+    where = () if plant is None else ("--plant", plant, "--config", str(ROOT / "config" / "pilot-ideal.toml"))
+    proc = cli(name, "--out", str(out), "--short", *where, *extra)
     assert proc.returncode == 0, proc.stderr[-3000:]
     for f in ("metrics.json", "plot.png", "report.md"):
         assert (out / f).stat().st_size > 500, f
@@ -92,6 +94,17 @@ def test_disturbance_with_and_without_feedforward(tmp_path: Path) -> None:
         assert m["failsafe_scans"] == 0 and m["disturbances"][0]["max_abs_dev_ph"] > 0.2  # the step is felt
     targets = {t["label"]: t for t in doc["targets"]}
     assert all(t["met"] in (True, False, None) for t in targets.values())
+
+
+def test_disturbance_on_the_pilot_is_rejected_with_and_without_feedforward(tmp_path: Path) -> None:
+    """The control issue's load-rejection targets on the short run (the +20 % acid step at 300 s), on ``pilot`` with
+    its shipped config: back within ±0.2 in 180 s with the feedforward and without it (the trim's fast rate)."""
+    doc = run("disturbance", tmp_path, plant=None)
+    assert doc["plant"] == "pilot" and doc["config"] == "emulator.toml"
+    for name in ("ff", "no_ff"):
+        (d,) = doc["metrics"][name]["disturbances"]
+        assert d["at_s"] == 300.0 and d["max_abs_dev_ph"] > 0.2  # felt
+        assert d["recovery_s"] is not None and d["recovery_s"] <= 180.0, name
 
 
 def test_step_metrics_on_a_known_signal() -> None:
@@ -147,6 +160,8 @@ def test_issue_scenario_on_its_own_plant(name: str, tmp_path: Path) -> None:
         assert verdict.startswith({True: "yes", False: "**no**", None: "—"}[t["met"]]), rows[t["label"]]
         if t["met"] is False and t["measured"] is not None:
             assert t["missed_by"] == pytest.approx(abs(t["measured"] - t["value"]))
+        if t["met"] is False and t["why"]:  # a miss the scenario explains is explained in the report
+            assert f"- **{t['label']}**: {t['why']}" in report.split("### Why the misses", 1)[1]
     for st in m["steps"]:
         assert st["settle_time_s"] is None or 0.0 <= st["settle_time_s"] <= scenario.short_duration_s
     for d in m["disturbances"]:
@@ -158,6 +173,9 @@ def test_issue_scenario_on_its_own_plant(name: str, tmp_path: Path) -> None:
     if name == "hs-setpoints":
         assert [(s["at_s"], s["to_ph"]) for s in m["steps"]] == [(300.0, 8.0)]  # the short run: the first step
         assert [t["met"] is None for t in doc["targets"]] == [False, False, True, True, True, True]
+    if name == "ideal-hour":  # the targets themselves, on the short run: config/pilot-ideal-tuned.toml holds 7
+        assert doc["config"] == "pilot-ideal-tuned.toml"
+        assert m["time_in_7pm1_pct"] >= 99.0 and m["time_in_band_pct"] >= 90.0
     if name in ("hs-buffer", "hs-acid"):
         assert [d["at_s"] for d in m["disturbances"]] == [300.0]
         assert doc["recovery_band_ph"] == 0.1

@@ -19,6 +19,7 @@ from phplc.config import Config, FeedforwardConfig, HybridConfig, load_config, m
 from phplc.control.safety import Mode, OperatorRequest
 from phplc.control.strategy import (
     Feedforward,
+    HybridParams,
     ProcessInputs,
     ShareLoop,
     Strategy,
@@ -306,6 +307,28 @@ def test_trim_stops_integrating_at_the_share_limit() -> None:
     assert down == sorted(down, reverse=True) and down[-1] < down[0]
     held = loop.trim
     assert loop.step(100.0, 6.5, 7.0, base, e, DT, hold=True) < h.share_max and loop.trim == held
+
+
+def test_the_trim_is_fast_only_on_a_departure_beyond_trim_fast_error() -> None:
+    """A load change — the pH leaving trim_fast_error after it had settled inside for trim_arm_s — is integrated at
+    trim_fast_rate; near the setpoint (the noise) and on the approach after a setpoint change, at trim_rate."""
+    slow, fast = HybridConfig().to_params(), HybridConfig(trim_fast_rate=0.7, trim_fast_error=0.2).to_params()
+    base = slow.initial_base_share
+
+    def moved(h: HybridParams, phs: list[float], u: float, setpoint: float = 7.0) -> float:
+        loop = ShareLoop(h)
+        loop._armed, loop._setpoint = True, setpoint
+        for ph in phs[:-1]:
+            loop.step(0.0, ph, setpoint, base, h.excess_per_share, DT, hold=False)
+        before = loop.trim
+        loop.step(u, phs[-1], setpoint, base, h.excess_per_share, DT, hold=False)
+        return loop.trim - before
+
+    settled = [7.0] * (round(slow.trim_arm_s / DT) + 1)
+    for ph, u in ((6.5, 60.0), (7.4, -30.0)):  # settled at 7, then beyond 0.2: 14× the slow rate
+        assert moved(fast, [*settled, ph], u) == pytest.approx(14.0 * moved(slow, [*settled, ph], u), rel=1e-12)
+        assert moved(fast, [*settled[:-10], ph], u) == moved(slow, [ph], u)  # not settled for long enough: slow
+    assert moved(fast, [*settled, 6.9], 10.0) == moved(slow, [*settled, 6.9], 10.0) != 0.0  # inside: slow
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
-from ..config import ConfigError
+from ..config import ConfigError, StrategyKind
 from ..tools.experiment import fmt, fmt_met, publish, run_experiment, scenario_names, write_index
 from .common import report_config_error
 
@@ -22,7 +22,7 @@ def add_parser(sub: Any) -> None:
         help=f"scenario name under config/experiments/ ({', '.join(scenario_names())}) or a path",
     )
     p.add_argument("--out", help="output directory: MCAP logs, metrics.json, plot.png, report.md")
-    p.add_argument("--strategy", choices=["hybrid", "fuzzy", "pid"], help="run only this strategy")
+    p.add_argument("--strategy", choices=list(get_args(StrategyKind)), help="run only this strategy")
     p.add_argument("--seed", type=int, help="emulator noise seed (default: the scenario's)")
     p.add_argument("--short", action="store_true", help="the shortened (CI) version")
     p.add_argument(

@@ -10,7 +10,12 @@ not jump.
 The block is deliberately tolerant of a wrong ``b``: a loop whose command jitters (noise through the PID) reverses
 often, and a mismatch then becomes a small dither rather than a cycle — ±20 % error in ``b`` changes nothing
 measurable on the emulator. Reversals smaller than ``min_reversal`` are left to the play, so the compensation can be
-kept from chattering on noise. One ``step`` per scan; no clock, no I/O.
+kept from chattering on noise.
+
+A stem with stick-slip (resolution ``r``) moves only once its command has moved more than ``r``; smaller moves only
+make the actuator hunt. ``min_step`` holds the written command until the loop's output has left it by that much, so a
+noisy loop writes fewer, meaningful moves; the loop's own state is untouched, so nothing winds up. One ``step`` per
+scan; no clock, no I/O.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ class ValveCompensationParams:
 
     backlash_pct: float
     min_reversal_pct: float
+    min_step_pct: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,13 +45,14 @@ class ValvesParams:
 class BacklashCompensator:
     """``step(command)`` → command to write; ``track(written)`` → the command that would have written it."""
 
-    __slots__ = ("_direction", "_last", "high", "low", "min_reversal", "width")
+    __slots__ = ("_direction", "_held", "_last", "high", "low", "min_reversal", "min_step", "width")
 
     def __init__(
         self,
         width: float,
         *,
         min_reversal: float = 0.0,
+        min_step: float = 0.0,
         output_limits: tuple[float, float] = (0.0, 100.0),
         initial: float = 0.0,
     ) -> None:
@@ -53,10 +60,14 @@ class BacklashCompensator:
             raise ValueError(f"backlash width must be ≥ 0, got {width!r}")
         if not min_reversal >= 0.0:
             raise ValueError(f"min_reversal must be ≥ 0, got {min_reversal!r}")
+        if not min_step >= 0.0:
+            raise ValueError(f"min_step must be ≥ 0, got {min_step!r}")
         self.width = width
         self.min_reversal = min_reversal
+        self.min_step = min_step
         self.low, self.high = output_limits
         self._last = initial
+        self._held = initial
         # 0: the play's state is unknown (a long-settled valve sits mid-gap); the first move chooses a side.
         self._direction = 0.0
 
@@ -66,6 +77,11 @@ class BacklashCompensator:
         return self._direction
 
     def step(self, command: float) -> float:
+        if self.min_step > 0.0:
+            if abs(command - self._held) < self.min_step and self.low < command < self.high:
+                command = self._held
+            else:
+                self._held = command
         last = self._last
         if command > last + self.min_reversal or (command > last and self._direction > 0.0):
             self._direction = 1.0
@@ -86,8 +102,11 @@ class BacklashCompensator:
         elif written < before:
             self._direction = -1.0
         self._last = written - 0.5 * self.width * self._direction
+        self._held = self._last
         return self._last
 
 
 def make_compensator(p: ValveCompensationParams, initial: float) -> BacklashCompensator:
-    return BacklashCompensator(p.backlash_pct, min_reversal=p.min_reversal_pct, initial=initial)
+    return BacklashCompensator(
+        p.backlash_pct, min_reversal=p.min_reversal_pct, min_step=p.min_step_pct, initial=initial
+    )

@@ -86,6 +86,8 @@ class HybridParams:
     sulfate_k2: float
     proportional_gain: float
     trim_rate: float
+    trim_fast_rate: float | None
+    trim_fast_error: float
     trim_band: float
     trim_slope_ph: float | None
     trim_arm_s: float
@@ -208,9 +210,13 @@ class ShareLoop:
     """pH error → base share: characterized proportional path plus the fuzzy velocity trim.
 
     share = base + trim + (K·(x_sp − x) + x_sp)/E, with x = excess_base(pH, α̂), E = excess base per unit share;
-    d(trim)/dt = trim_rate·(u/100)·g, u the fuzzy output on the pH error e and g the titration curve's secant
+    d(trim)/dt = r·(u/100)·g, u the fuzzy output on the pH error e and g the titration curve's secant
     slope between pH and setpoint, (x_sp − x)/(E·e) — the local slope at the setpoint when e → 0. The secant
-    makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape. At setpoints where
+    makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape. r is trim_rate,
+    or trim_fast_rate while |e| > trim_fast_error once e has stayed inside it for trim_arm_s since the last
+    setpoint change (settled): a load change is integrated away fast, while near the setpoint, where the error is
+    mostly noise, a fast integral would carry that noise into the next setpoint change, and on an approach it would
+    overshoot. At setpoints where
     the curve is flatter than at ``trim_slope_ph`` the gain is scaled down by the ratio of the two slopes: a share
     bias learned there is too coarse for neutral, where it would be carried after the next setpoint change.
     """
@@ -219,6 +225,8 @@ class ShareLoop:
         "_armed",
         "_cache",
         "_cache_key",
+        "_calm_s",
+        "_fast_ok",
         "_setpoint",
         "_settled_s",
         "_start_share",
@@ -230,6 +238,8 @@ class ShareLoop:
         self.cfg = cfg
         self.trim = 0.0
         self._armed = False  # the error has been inside trim_band since start-up / the last setpoint change
+        self._fast_ok = False  # since then the error has stayed inside trim_fast_error for trim_arm_s: settled,
+        self._calm_s = 0.0  # so a departure is a load change; _calm_s: how long it has stayed inside
         self._settled_s = 0.0  # how long the error has stayed inside trim_band, while not armed
         self._start_share = NAN  # bumpless start: the share the first scan must produce
         self._setpoint = NAN
@@ -290,6 +300,8 @@ class ShareLoop:
         if setpoint != self._setpoint:
             self._setpoint = setpoint
             self._armed = False
+            self._fast_ok = False
+            self._calm_s = 0.0
             self._settled_s = 0.0
         if not self._armed:
             inside = abs(e) < cfg.trim_band
@@ -302,7 +314,16 @@ class ShareLoop:
             hold = True
         hold = hold or not self._armed
         old = self.trim
-        trim = old if hold else old + cfg.trim_rate * (u / 100.0) * g * dt
+        rate = cfg.trim_rate
+        if cfg.trim_fast_rate is not None:
+            if abs(e) <= cfg.trim_fast_error:
+                self._calm_s += dt
+                self._fast_ok = self._fast_ok or self._calm_s >= cfg.trim_arm_s
+            else:
+                self._calm_s = 0.0
+                if self._fast_ok:
+                    rate = cfg.trim_fast_rate
+        trim = old if hold else old + rate * (u / 100.0) * g * dt
         # Anti-windup: integrating may not push the share beyond its limits, but the clamp never moves the trim to
         # cancel a saturated proportional path (after a visit to pH 12.7 that left a trim holding the share at its
         # limit back at the setpoint, for the hours the slow integral needs to unwind it).

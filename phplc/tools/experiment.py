@@ -60,6 +60,7 @@ class Target(_Model):
     value: float
     label: str
     paper: str = ""
+    why: str = Field("", description="when it is missed, why: the measurement that shows it, and the command for it")
 
 
 class FeedSteps(_Model):
@@ -546,6 +547,9 @@ def report(
             f"| {cell(r['label'])} | {fmt(r['measured'])} | {r['op']} {r['value']:g} | {cell(r['paper'])} | "
             f"{fmt_met(r)} |"
         )
+    whys = [f"- **{r['label']}**: {r['why']}" for r in results if r["met"] is False and r["why"]]
+    if whys:
+        lines += ["", "### Why the misses", "", *whys]
     lines += [
         "",
         "## Runs",
@@ -660,7 +664,7 @@ def write_index(docs: Path) -> Path:
 
 CONTROLLER_FOR_PLANT = {
     "pilot": "emulator.toml",
-    "pilot-ideal": "pilot-ideal.toml",
+    "pilot-ideal": "pilot-ideal-tuned.toml",
     "henson-seborg": "henson-seborg.toml",
 }
 """The shipped controller config each shipped plant runs with unless ``--config`` says otherwise."""
@@ -685,7 +689,8 @@ def run_experiment(
     seed = scenario.seed if seed is None else seed
     events = scenario_events(scenario, path)
     check_plant(scenario, path, plant, events)
-    base = load_config(base_config or config_path(CONTROLLER_FOR_PLANT.get(plant, "emulator.toml")))
+    base_path = base_config or config_path(CONTROLLER_FOR_PLANT.get(plant, "emulator.toml"))
+    base = load_config(base_path)
     variants = scenario.variants
     if strategy is not None:
         variants = [Variant(name=strategy, controller={"strategy": {"kind": strategy}})]
@@ -725,6 +730,7 @@ def run_experiment(
         "experiment": scenario.name,
         "plant": plant,
         "seed": seed,
+        "config": base_path.name,
         "duration_s": duration,
         "short": short,
         "settle_band_ph": scenario.settle_band_ph,
