@@ -61,6 +61,10 @@ def belief(kind: str, co2: float) -> dict[str, Any]:
     return {"strategy": {"kind": kind, "hybrid": {"base_carbonate_per_naoh": co2}}, "flow_loops": PID}
 
 
+NO_ESTIMATE_LOW = {**belief("hybrid", 0.0095)["strategy"], "buffer_estimation": {"enabled": False}}
+NO_ESTIMATE_HIGH = {**belief("hybrid", 0.0285)["strategy"], "buffer_estimation": {"enabled": False}}
+
+
 #: name → controller patch on top of the plant's shipped config, or another shipped config file
 VARIANTS: dict[str, dict[str, Any] | str] = {
     "shipped config": {},
@@ -79,6 +83,8 @@ VARIANTS: dict[str, dict[str, Any] | str] = {
     "hybrid, pid, belief −50 %": belief("hybrid", 0.0095),
     "hybrid, pid, belief +50 %": belief("hybrid", 0.0285),
     "hybrid, pid, no carbonate model": belief("hybrid", 0.0),
+    "hybrid, pid, belief −50 %, no estimate": {**belief("hybrid", 0.0095), "strategy": NO_ESTIMATE_LOW},
+    "hybrid, pid, belief +50 %, no estimate": {**belief("hybrid", 0.0285), "strategy": NO_ESTIMATE_HIGH},
     "model, pid": {"strategy": {"kind": "model"}, "flow_loops": PID},
     "model, trim + lead + meter lag 13 s": {"strategy": {"kind": "model"}, "flow_loops": TRIM_TUNED},
     "model, pid, belief −50 %": belief("model", 0.0095),
@@ -87,7 +93,7 @@ VARIANTS: dict[str, dict[str, Any] | str] = {
 }
 
 #: rows about what only the buffered pilot has (its carbonate, its stick-slip valves)
-PILOT_ONLY = {"belief −50 %", "belief +50 %", "no carbonate model", "every move written"}
+PILOT_ONLY = {"belief −50 %", "belief +50 %", "no carbonate model", "every move written", "no estimate"}
 #: rows that on the pilot repeat its shipped config
 IDEAL_ONLY = {"hybrid, pid"}
 

@@ -25,6 +25,7 @@ from plant_emulator.errors import ConfigError as ConfigError
 from plant_emulator.errors import read_toml
 
 from .control.backlash import ValveCompensationParams, ValvesParams
+from .control.buffer import BufferEstimationParams
 from .control.fuzzy import (
     PAPER_INPUT,
     PAPER_OUTPUT,
@@ -514,12 +515,40 @@ class ModelConfig(Model):
         return ModelParams(**self.model_dump())
 
 
+class BufferEstimationConfig(Model):
+    """Online estimate of the base feed's CO2 per NaOH from two settled operating points (phplc/control/buffer.py):
+    it replaces ``strategy.hybrid.base_carbonate_per_naoh`` in the characterizer once it has one."""
+
+    enabled: bool = False
+    band_ph: float = Field(0.2, gt=0, description="a point counts while the pH is within this of the setpoint")
+    settle_s: float = Field(60.0, ge=0, description="after it has stayed there this long, s")
+    window_s: float = Field(120.0, gt=0, description="averaged over this, s (the flow meters' noise)")
+    min_sensitivity: float = Field(
+        0.2,
+        gt=0,
+        description="the least difference in the carbonate's protons per mol between the two points (7 → 10: "
+        "0.49; 7 → 8.5: 0.17): closer points cannot tell the buffer from the meters' noise",
+    )
+    low: float = Field(0.25, ge=0, description="the estimate is kept within [low, high] × the configured belief")
+    high: float = Field(4.0, gt=0)
+
+    def to_params(self) -> BufferEstimationParams:
+        return BufferEstimationParams(**self.model_dump())
+
+    @model_validator(mode="after")
+    def _limits(self) -> BufferEstimationConfig:
+        if not self.low <= 1.0 <= self.high:
+            raise ValueError("need low <= 1 <= high")
+        return self
+
+
 class StrategyConfig(Model):
     kind: StrategyKind = "hybrid"
     hybrid: HybridConfig = HybridConfig()
     ph_pid: PhPidConfig = PhPidConfig()
     feedforward: FeedforwardConfig = FeedforwardConfig()
     model: ModelConfig = ModelConfig()
+    buffer_estimation: BufferEstimationConfig = BufferEstimationConfig()
 
 
 if set(get_args(StrategyKind)) != set(OUTER_LOOPS):  # pragma: no cover - a programming error, caught at import
@@ -708,6 +737,7 @@ class Config(Model):
             flow_loops=self.flow_loops.to_params(),
             valves=self.valves.to_params(),
             model=st.model.to_params(),
+            buffer=st.buffer_estimation.to_params(),
         )
 
     def tag(self, name: str) -> Tag:

@@ -120,14 +120,23 @@ def test_hybrid_holds_7_within_0p2_when_the_flow_meters_allow(make_emulator: Emu
     assert result.dropped == 0 and is_finished(result.files[0])
 
 
-@pytest.mark.parametrize("carbonate_error", [-0.5, 0.0, 0.5])
+@pytest.mark.parametrize(("carbonate_error", "feed_error"), [(-0.5, 0.02), (0.0, 0.0), (0.5, -0.02)])
 def test_pilot_from_acid_tank_to_7_held_then_10_and_back_held(
-    make_emulator: EmulatorFactory, tmp_path: Path, carbonate_error: float
+    make_emulator: EmulatorFactory, tmp_path: Path, carbonate_error: float, feed_error: float
 ) -> None:
     """The buffered pilot plant (the default) and config/emulator.toml: from the acid tank (pH 3) into 7 ± 0.2 and
     held there; a step to 10, held within ±0.2; back to 7, held within ±0.2 — over Modbus TCP in lockstep, with the
-    controller told the feed's carbonate right and 50 % off either way."""
-    emu = make_emulator(lockstep=True, seed=3)
+    controller told the feed's carbonate right and 50 % off either way, and the plant's feeds 2 % off the config's
+    (acid up and base down, or the reverse). The online buffer estimate, learnt between 7 and 10, ends near the
+    plant's figure whatever the belief."""
+    default = PlantParams.default()
+    params = default.model_copy(
+        update={
+            "acid_line": default.acid_line.model_copy(update={"feed_concentration_mol_l": 0.052 * (1 + feed_error)}),
+            "base_line": default.base_line.model_copy(update={"feed_concentration_mol_l": 0.052 * (1 - feed_error)}),
+        }
+    )
+    emu = make_emulator(lockstep=True, seed=3, params=params)
     belief = 0.019 * (1.0 + carbonate_error)
     cfg = controller_config(
         emu.port,
@@ -152,10 +161,12 @@ def test_pilot_from_acid_tank_to_7_held_then_10_and_back_held(
     assert down is not None and down < 300.0
     held_back = max(abs(p - 7.0) for p in ph_series(records, 1800.0, 2400.0))
     assert held_back <= 0.2
+    learnt = records[-1]["co2_per_naoh"]
+    assert abs(learnt / 0.019 - 1.0) < 0.35, learnt
     print(
         f"\npilot: 7±0.2 at {reach:.1f} s, max dev 700–1200 s {held:.3f}; up {up:.1f} s, overshoot {overshoot:.3f}"
         f" (held {held_10:.3f});"
-        f" back ±0.2 {down:.1f} s, max dev 1800–2400 s {held_back:.3f}"
+        f" back ±0.2 {down:.1f} s, max dev 1800–2400 s {held_back:.3f}; CO2/NaOH learnt {learnt:.4f}"
     )
     assert result.dropped == 0 and is_finished(result.files[0])
 
@@ -340,6 +351,9 @@ def test_make_run_is_experiment_one_and_ends_with_its_verdict(tmp_path: Path) ->
         timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
+    learnt = next(x for x in proc.stdout.splitlines() if "buffer learnt online" in x)
+    assert "0.0190 (configured)" in learnt  # config/emulator.toml's figure; the estimate is the plant's to ±35 %
+    assert abs(float(learnt.split("→ ")[1].split()[0]) / 0.019 - 1.0) < 0.35, learnt
     verdict = proc.stdout.split("demo: verdict", 1)[1].splitlines()[1:]
     labels = [line.split("  ")[1] for line in verdict]
     assert any("step up 7→10" in x for x in labels) and any("hold at 7" in x for x in labels)

@@ -123,6 +123,22 @@ class InvariantObserver:
         self.reading += g * innovation
         self.d += g * dx / p.disturbance_time_s
 
+    def rebuffer(self, scale: float, flow: float, setpoint: float) -> None:
+        """The feed's CO2 belief is scaled by ``scale``: scale the tank's carbonate with it and re-read x from the
+        pH the model holds (so the predicted reading does not jump); then move d by what keeps the tank's balance at
+        ``flow`` (the law's total flow) and the law's pull toward ``setpoint`` where they were, so this scan's share is
+        unchanged: the change costs no bump, and the innovation takes it from there."""
+        if not (self.started and math.isfinite(scale) and scale >= 0.0):
+            return
+        p = self.p
+        x_sp = excess_base(setpoint, self.alpha, self.k1, self.k2, self.carbonate)
+        self.carbonate *= scale
+        x = excess_base(self.model_ph, self.alpha, self.k1, self.k2, self.carbonate)
+        dx_sp = excess_base(setpoint, self.alpha, self.k1, self.k2, self.carbonate) - x_sp
+        dx = x - self.x
+        self.d += dx * flow / p.flow_time_unit_s / p.tank_volume + (dx_sp - dx) / p.closed_loop_time_s
+        self.x = x
+
     def share_for(self, setpoint: float, total_flow: float, feeds: tuple[float, float, float]) -> float:
         """The base share of ``total_flow`` that moves x toward excess_base(setpoint) at the law's time constant."""
         p = self.p

@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 from typing import ClassVar, Protocol
 
 from .backlash import ValvesParams, make_compensator
+from .buffer import BufferEstimationParams, BufferEstimator
 from .fuzzy import FuzzyParams
 from .inner import FlowLoopsParams, InnerOutput, LeadLag, ValveFeedforward, make_inner
 from .invariant import InvariantObserver, ModelParams
@@ -69,6 +70,7 @@ class StrategyOutput:
     acid_conc_est: float
     base_conc_est: float
     holding: bool  # an input the strategy needs was bad: outputs held
+    co2_per_naoh: float  # the buffer belief in use while the estimator is on (NaN: off)
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,6 +134,7 @@ class StrategyParams:
     flow_loops: FlowLoopsParams
     valves: ValvesParams
     model: ModelParams
+    buffer: BufferEstimationParams
 
 
 def kohlrausch_concentration(cell: ConductivityCellParams, kappa: float) -> float:
@@ -269,6 +272,21 @@ class ShareLoop:
         """Make the next scan's share ``share`` (bumpless start from the measured flows)."""
         self._start_share = share
 
+    def rebase(
+        self, ph: float, setpoint: float, excess_per_share: float, sulfate: float, old: float, new: float
+    ) -> None:
+        """The tank's believed carbonate changes from ``old`` to ``new`` (mol/L): move the trim by what that moves
+        the characterized path at this pH and setpoint, so this scan's share is the same (bumpless)."""
+        cfg = self.cfg
+        ph = min(max(ph, 0.0), 14.0)
+
+        def path(carbonate: float) -> float:
+            x_sp = excess_base(setpoint, sulfate, cfg.sulfate_k1, cfg.sulfate_k2, carbonate)
+            x = excess_base(ph, sulfate, cfg.sulfate_k1, cfg.sulfate_k2, carbonate)
+            return (cfg.proportional_gain * (x_sp - x) + x_sp) / excess_per_share
+
+        self.trim += path(old) - path(new)
+
     def step(
         self,
         u: float,
@@ -382,6 +400,11 @@ class OuterLoop(Protocol):
 
     def step(self, x: OuterInputs, dt: float) -> OuterOutput: ...
 
+    def rebuffer(self, x: OuterInputs, carbonate: float) -> None:
+        """The buffer belief changed: the tank's carbonate is now ``carbonate`` (``x`` has the old one); continue
+        from this scan's share bumplessly."""
+        ...
+
 
 class HybridOuter:
     """``hybrid``: the fuzzy block's output is the share loop's velocity trim (``ShareLoop``)."""
@@ -405,6 +428,9 @@ class HybridOuter:
         hold = x.overridden or x.flows_off
         share = self.loop.step(u, x.ph, x.setpoint, x.base, x.excess_per_share, dt, hold, x.sulfate, x.carbonate)
         return OuterOutput(share, u, None)
+
+    def rebuffer(self, x: OuterInputs, carbonate: float) -> None:
+        self.loop.rebase(x.ph, x.setpoint, x.excess_per_share, x.sulfate, x.carbonate, carbonate)
 
 
 class FuzzyOuter(HybridOuter):
@@ -436,6 +462,9 @@ class PidOuter:
             self.ph_pid.track(x.share)  # hold the share, re-seed the integral for a bumpless return
         out = self.ph_pid.step(x.setpoint, x.ph, dt)
         return OuterOutput(out.output, NAN, out)
+
+    def rebuffer(self, x: OuterInputs, carbonate: float) -> None:
+        """No characterizer: nothing to re-base."""
 
 
 class ModelOuter:
@@ -480,6 +509,13 @@ class ModelOuter:
         share = obs.share_for(x.setpoint, self.total_flow, feeds)
         return OuterOutput(min(max(share, self._limits[0]), self._limits[1]), NAN, None)
 
+    def rebuffer(self, x: OuterInputs, carbonate: float) -> None:
+        naoh = x.base * x.base_feed
+        if naoh > 0.0 and self.co2_per_naoh > 0.0:
+            new = carbonate / naoh
+            self.observer.rebuffer(new / self.co2_per_naoh, self.total_flow, x.setpoint)  # the law's flow: no bump
+            self.co2_per_naoh = new
+
 
 #: ``strategy.kind`` → its outer loop: the one list of kinds (phplc/config.py checks its own against it).
 OUTER_LOOPS: Mapping[str, Callable[[StrategyParams], OuterLoop]] = {
@@ -513,6 +549,13 @@ class Strategy:
             loops, ff, 100.0 * (1 - s0) * f_tot / self.acid_range, 100.0 * s0 * f_tot / self.base_range
         )
         self.ff = Feedforward(params.feedforward) if params.feedforward.enabled else None
+        #: CO2 per NaOH the characterizer is told: the configured belief until the estimator, if on, has one.
+        self.co2_per_naoh = h.base_carbonate_per_naoh
+        self.buffer = (
+            BufferEstimator(params.buffer, h.base_carbonate_per_naoh, h.sulfate_k1, h.sulfate_k2)
+            if params.buffer.enabled
+            else None
+        )
         self._share = s0
         self._ff_share = NAN
         self._started = False
@@ -555,6 +598,19 @@ class Strategy:
         base_ok = abs(x.base_flow - base_sp) <= tol * self.base_range
         return not (base_ok and (self.hybrid.wild_acid or abs(x.acid_flow - acid_sp) <= tol * self.acid_range))
 
+    def _estimate_buffer(self, ox: OuterInputs, x: ProcessInputs, naoh: float, dt: float) -> None:
+        """Feed the estimator this scan's settled-point data; on a new estimate, re-base the outer loop bumplessly
+        and make ``ox`` carry the new carbonate (``naoh``: the tank's NaOH from the base feed, mol/L)."""
+        assert self.buffer is not None
+        total = x.acid_flow + x.base_flow
+        usable = math.isfinite(total) and total > 0.05 * self.hybrid.total_flow and not ox.overridden
+        measured = x.base_flow / total if usable else NAN
+        c = self.buffer.step(ox.ph, ox.setpoint, measured, ox.excess_per_share, ox.acid_feed, dt)
+        if c is not None and c != self.co2_per_naoh:
+            self.co2_per_naoh = c
+            self.outer.rebuffer(ox, naoh * c)
+            ox.carbonate = naoh * c
+
     def step(
         self, x: ProcessInputs, setpoint: float, dt: float, applied: tuple[float, float] | None = None
     ) -> StrategyOutput:
@@ -582,7 +638,7 @@ class Strategy:
         sulfate = (1.0 - base) * acid_conc
         # And its carbonate: the base's share times the base feed's strength (E − 2·C1) times its CO2 per NaOH.
         base_conc = max(excess_per_share - 2.0 * acid_conc, 0.0)
-        carbonate = base * base_conc * h.base_carbonate_per_naoh
+        carbonate = base * base_conc * self.co2_per_naoh
 
         u = NAN
         ph_out: PidOutput | None = None
@@ -606,6 +662,8 @@ class Strategy:
                 acid_conc,
                 base_conc,
             )
+            if self.buffer is not None:
+                self._estimate_buffer(ox, x, base * base_conc, dt)
             out = self.outer.step(ox, dt)
             self._share, u, ph_out = out.share, out.fuzzy_output, out.ph_pid
         share = self._share
@@ -632,4 +690,5 @@ class Strategy:
             acid_conc_est=c1,
             base_conc_est=c2,
             holding=holding or inner.holding,
+            co2_per_naoh=self.co2_per_naoh if self.buffer is not None else NAN,
         )

@@ -64,6 +64,7 @@ def output_fields(y: ProgramOutputs) -> dict[str, Any]:
         "ph_pid": _pid(st.ph_pid),
         "conc": {"acid": _num(st.acid_conc_est), "base": _num(st.base_conc_est)},
         "holding": st.holding,
+        "co2_per_naoh": _num(st.co2_per_naoh),
         "acid_valve": sf.acid_valve,
         "base_valve": sf.base_valve,
         "mode": sf.mode.value,

@@ -103,6 +103,10 @@ def scan_schema(roles: Iterable[str]) -> dict[str, Any]:
             "ph_pid": _pid("pH"),
             "conc": _obj("estimated acid and base concentrations, mol/L", {"acid": _NUM, "base": _NUM}),
             "holding": _BOOL,
+            "co2_per_naoh": {
+                "type": "number",
+                "description": "buffer belief in use, mol CO2 per mol NaOH (strategy.buffer_estimation on)",
+            },
             "acid_valve": {"type": "number", "minimum": 0, "maximum": 100, "description": "command, %"},
             "base_valve": {"type": "number", "minimum": 0, "maximum": 100, "description": "command, %"},
             "mode": _MODE,

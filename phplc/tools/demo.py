@@ -115,6 +115,13 @@ def main(argv: list[str] | None = None) -> int:
                     f" min {min(tail):5.2f}, max {max(tail):5.2f}"
                 )
         print(f"  final pH {ph[-1]:.2f}; replay with: .venv/bin/phplc replay {new[-1]} --summary")
+        learnt = [(s["t"], s["co2_per_naoh"]) for s in scans if s.get("co2_per_naoh") is not None]
+        if learnt and learnt[-1][1] != learnt[0][1]:
+            t_learnt = next(t for t, c in learnt if c != learnt[0][1])
+            print(
+                f"  buffer learnt online: CO2/NaOH {learnt[0][1]:.4f} (configured) → {learnt[-1][1]:.4f}"
+                f" (first estimate at {t_learnt:.0f} s, from the settled points at 7 and at 10)"
+            )
         rows = verdict(new[-1], scans, wall)
         width = max(len(r[0]) for r in rows)
         print("demo: verdict, experiment 1 (the paper's targets and the control issue's)")
