@@ -598,18 +598,19 @@ class Strategy:
         base_ok = abs(x.base_flow - base_sp) <= tol * self.base_range
         return not (base_ok and (self.hybrid.wild_acid or abs(x.acid_flow - acid_sp) <= tol * self.acid_range))
 
-    def _estimate_buffer(self, ox: OuterInputs, x: ProcessInputs, naoh: float, dt: float) -> None:
+    def _estimate_buffer(self, ox: OuterInputs, x: ProcessInputs, naoh: float, dt: float) -> OuterInputs:
         """Feed the estimator this scan's settled-point data; on a new estimate, re-base the outer loop bumplessly
-        and make ``ox`` carry the new carbonate (``naoh``: the tank's NaOH from the base feed, mol/L)."""
+        and return ``ox`` with the new carbonate (``naoh``: the tank's NaOH from the base feed, mol/L)."""
         assert self.buffer is not None
         total = x.acid_flow + x.base_flow
         usable = math.isfinite(total) and total > 0.05 * self.hybrid.total_flow and not ox.overridden
         measured = x.base_flow / total if usable else NAN
         c = self.buffer.step(ox.ph, ox.setpoint, measured, ox.excess_per_share, ox.acid_feed, dt)
-        if c is not None and c != self.co2_per_naoh:
-            self.co2_per_naoh = c
-            self.outer.rebuffer(ox, naoh * c)
-            ox.carbonate = naoh * c
+        if c is None or c == self.co2_per_naoh:
+            return ox
+        self.co2_per_naoh = c
+        self.outer.rebuffer(ox, naoh * c)
+        return replace(ox, carbonate=naoh * c)
 
     def step(
         self, x: ProcessInputs, setpoint: float, dt: float, applied: tuple[float, float] | None = None
@@ -663,7 +664,7 @@ class Strategy:
                 base_conc,
             )
             if self.buffer is not None:
-                self._estimate_buffer(ox, x, base * base_conc, dt)
+                ox = self._estimate_buffer(ox, x, base * base_conc, dt)
             out = self.outer.step(ox, dt)
             self._share, u, ph_out = out.share, out.fuzzy_output, out.ph_pid
         share = self._share
