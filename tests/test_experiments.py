@@ -84,6 +84,11 @@ def test_compare_runs_every_strategy_on_one_seed(tmp_path: Path) -> None:
         metrics["hybrid"]["iae"] / metrics["fuzzy"]["iae"]
     )
     assert metrics["hybrid"]["iae"] < metrics["fuzzy"]["iae"]  # the paper: hybrid tracks better
+    for name in ("hybrid", "fuzzy"):  # the stems move less than their commands: the play and stick-slip absorb some
+        assert 0.0 < metrics[name]["stem_travel_pct"] < metrics[name]["valve_travel_pct"]
+    assert metrics["ratios"]["stem_travel_hybrid_over_fuzzy"] == pytest.approx(
+        metrics["hybrid"]["stem_travel_pct"] / metrics["fuzzy"]["stem_travel_pct"]
+    )
 
 
 def test_disturbance_with_and_without_feedforward(tmp_path: Path) -> None:

@@ -343,6 +343,19 @@ def disturbance_metrics(
     return out
 
 
+def stem_travel(scans: Sequence[Mapping[str, Any]]) -> float | None:
+    """How far the stems moved, both valves, % summed, from their position readbacks (None: not bound). Unlike the
+    command travel it leaves out what the play and the stick-slip absorb."""
+    total, seen = 0.0, False
+    for a, b in itertools.pairwise(scans):
+        pa = (a["x"].get("acid_valve_position"), a["x"].get("base_valve_position"))
+        pb = (b["x"].get("acid_valve_position"), b["x"].get("base_valve_position"))
+        if None not in pa and None not in pb:
+            total += abs(pb[0] - pa[0]) + abs(pb[1] - pa[1])
+            seen = True
+    return total if seen else None
+
+
 def run_metrics(run: VariantRun, scenario: Scenario, disturbance_times: Sequence[float]) -> dict[str, Any]:
     scans = run.scans
     dt = float(scans[0]["dt"])
@@ -363,6 +376,7 @@ def run_metrics(run: VariantRun, scenario: Scenario, disturbance_times: Sequence
         "iae": sum(abs(e) for e in err) * dt,
         "ise": sum(e * e for e in err) * dt,
         "valve_travel_pct": travel,
+        "stem_travel_pct": stem_travel(scans),
         "max_abs_dev_ph": max(abs(e) for e in err) if err else math.nan,
         "time_outside_band_s": outside,
         "window_s": [t[win[0]], t[win[-1]] + dt] if win else None,
@@ -554,14 +568,16 @@ def report(
         "",
         "## Runs",
         "",
-        f"| variant | IAE | ISE | valve travel % | max dev pH | outside 7±1 s | in 7±1 % | in ±{band:g} % | mean pH |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| variant | IAE | ISE | valve travel % | stem travel % | max dev pH | outside 7±1 s | in 7±1 % "
+        f"| in ±{band:g} % | mean pH |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in metrics.items():
         if name == "ratios":
             continue
         lines.append(
             f"| {name} | {fmt(m['iae'])} | {fmt(m['ise'])} | {fmt(m['valve_travel_pct'])} | "
+            f"{'—' if m['stem_travel_pct'] is None else fmt(m['stem_travel_pct'])} | "
             f"{fmt(m['max_abs_dev_ph'])} | {fmt(m['time_outside_band_s'])} | {fmt(m['time_in_7pm1_pct'])} | "
             f"{fmt(m['time_in_band_pct'])} | {fmt(m['mean_ph'])} |"
         )
@@ -723,6 +739,9 @@ def run_experiment(
                     ratios[f"valve_travel_{a}_over_{b}"] = (
                         metrics[a]["valve_travel_pct"] / metrics[b]["valve_travel_pct"]
                     )
+                sa, sb = metrics[a]["stem_travel_pct"], metrics[b]["stem_travel_pct"]
+                if sa is not None and sb:
+                    ratios[f"stem_travel_{a}_over_{b}"] = sa / sb
     if ratios:
         metrics["ratios"] = ratios
     results = evaluate(scenario.targets, metrics)
