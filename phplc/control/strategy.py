@@ -272,6 +272,10 @@ class ShareLoop:
         """Make the next scan's share ``share`` (bumpless start from the measured flows)."""
         self._start_share = share
 
+    def _path(self, x_sp: float, x: float, excess_per_share: float) -> float:
+        """The characterized proportional path's share, (K·(x_sp − x) + x_sp)/E."""
+        return (self.cfg.proportional_gain * (x_sp - x) + x_sp) / excess_per_share
+
     def rebase(
         self, ph: float, setpoint: float, excess_per_share: float, sulfate: float, old: float, new: float
     ) -> None:
@@ -282,8 +286,9 @@ class ShareLoop:
 
         def path(carbonate: float) -> float:
             x_sp = excess_base(setpoint, sulfate, cfg.sulfate_k1, cfg.sulfate_k2, carbonate)
-            x = excess_base(ph, sulfate, cfg.sulfate_k1, cfg.sulfate_k2, carbonate)
-            return (cfg.proportional_gain * (x_sp - x) + x_sp) / excess_per_share
+            return self._path(
+                x_sp, excess_base(ph, sulfate, cfg.sulfate_k1, cfg.sulfate_k2, carbonate), excess_per_share
+            )
 
         self.trim += path(old) - path(new)
 
@@ -312,7 +317,7 @@ class ShareLoop:
         k1, k2 = cfg.sulfate_k1, cfg.sulfate_k2
         x_sp, slope_sp, g_factor = self._setpoint_terms(setpoint, excess_per_share, sulfate, carbonate)
         x = excess_base(ph, sulfate, k1, k2, carbonate)
-        p = (cfg.proportional_gain * (x_sp - x) + x_sp) / excess_per_share
+        p = self._path(x_sp, x, excess_per_share)
         e = setpoint - ph
         g = ((x_sp - x) / (excess_per_share * e) if abs(e) > 1e-06 else slope_sp) * g_factor
         if setpoint != self._setpoint:
@@ -400,9 +405,9 @@ class OuterLoop(Protocol):
 
     def step(self, x: OuterInputs, dt: float) -> OuterOutput: ...
 
-    def rebuffer(self, x: OuterInputs, carbonate: float) -> None:
-        """The buffer belief changed: the tank's carbonate is now ``carbonate`` (``x`` has the old one); continue
-        from this scan's share bumplessly."""
+    def rebuffer(self, x: OuterInputs, co2_per_naoh: float, carbonate: float) -> None:
+        """The buffer belief changed to ``co2_per_naoh``: the tank's carbonate is now ``carbonate`` (``x`` has the
+        old one); continue from this scan's share bumplessly."""
         ...
 
 
@@ -429,7 +434,7 @@ class HybridOuter:
         share = self.loop.step(u, x.ph, x.setpoint, x.base, x.excess_per_share, dt, hold, x.sulfate, x.carbonate)
         return OuterOutput(share, u, None)
 
-    def rebuffer(self, x: OuterInputs, carbonate: float) -> None:
+    def rebuffer(self, x: OuterInputs, co2_per_naoh: float, carbonate: float) -> None:
         self.loop.rebase(x.ph, x.setpoint, x.excess_per_share, x.sulfate, x.carbonate, carbonate)
 
 
@@ -463,7 +468,7 @@ class PidOuter:
         out = self.ph_pid.step(x.setpoint, x.ph, dt)
         return OuterOutput(out.output, NAN, out)
 
-    def rebuffer(self, x: OuterInputs, carbonate: float) -> None:
+    def rebuffer(self, x: OuterInputs, co2_per_naoh: float, carbonate: float) -> None:
         """No characterizer: nothing to re-base."""
 
 
@@ -509,12 +514,10 @@ class ModelOuter:
         share = obs.share_for(x.setpoint, self.total_flow, feeds)
         return OuterOutput(min(max(share, self._limits[0]), self._limits[1]), NAN, None)
 
-    def rebuffer(self, x: OuterInputs, carbonate: float) -> None:
-        naoh = x.base * x.base_feed
-        if naoh > 0.0 and self.co2_per_naoh > 0.0:
-            new = carbonate / naoh
-            self.observer.rebuffer(new / self.co2_per_naoh, self.total_flow, x.setpoint)  # the law's flow: no bump
-            self.co2_per_naoh = new
+    def rebuffer(self, x: OuterInputs, co2_per_naoh: float, carbonate: float) -> None:
+        if self.co2_per_naoh > 0.0:
+            self.observer.rebuffer(co2_per_naoh / self.co2_per_naoh, self.total_flow, x.setpoint)  # the law's flow
+            self.co2_per_naoh = co2_per_naoh
 
 
 #: ``strategy.kind`` → its outer loop: the one list of kinds (phplc/config.py checks its own against it).
@@ -577,9 +580,14 @@ class Strategy:
             self.inner.track(*self._valves)
             self.acid_comp = make_compensator(self._valve_params.acid, self._valves[0])
             self.base_comp = make_compensator(self._valve_params.base, self._valves[1])
+        measured = self._measured_share(x)
+        if self.hybrid.bumpless_start and math.isfinite(measured):
+            self.outer.start_at(min(max(measured, self.hybrid.share_min), self.hybrid.share_max))
+
+    def _measured_share(self, x: ProcessInputs) -> float:
+        """The base share the flow meters read (NaN while they are bad or the flows too small to tell)."""
         total = x.acid_flow + x.base_flow
-        if self.hybrid.bumpless_start and math.isfinite(total) and total > 0.05 * self.hybrid.total_flow:
-            self.outer.start_at(min(max(x.base_flow / total, self.hybrid.share_min), self.hybrid.share_max))
+        return x.base_flow / total if math.isfinite(total) and total > 0.05 * self.hybrid.total_flow else NAN
 
     def _flow_setpoints(self, share: float, acid_flow: float) -> tuple[float, float]:
         """(acid, base) flow setpoints for ``share``: of the total flow, or, with a wild acid stream, in ratio to the
@@ -602,14 +610,12 @@ class Strategy:
         """Feed the estimator this scan's settled-point data; on a new estimate, re-base the outer loop bumplessly
         and return ``ox`` with the new carbonate (``naoh``: the tank's NaOH from the base feed, mol/L)."""
         assert self.buffer is not None
-        total = x.acid_flow + x.base_flow
-        usable = math.isfinite(total) and total > 0.05 * self.hybrid.total_flow and not ox.overridden
-        measured = x.base_flow / total if usable else NAN
+        measured = NAN if ox.overridden else self._measured_share(x)
         c = self.buffer.step(ox.ph, ox.setpoint, measured, ox.excess_per_share, ox.acid_feed, dt)
         if c is None or c == self.co2_per_naoh:
             return ox
         self.co2_per_naoh = c
-        self.outer.rebuffer(ox, naoh * c)
+        self.outer.rebuffer(ox, c, naoh * c)
         return replace(ox, carbonate=naoh * c)
 
     def step(
