@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test test-fast lint typecheck check bench bench-smoke ph7-study control-study feed-step-bound experiments clean
+.PHONY: setup run test test-fast lint typecheck check bench bench-smoke ph7-study control-study hold-study feed-step-bound experiments clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -45,6 +45,7 @@ bench-smoke: $(STAMP)
 	$(BIN)/python bench/run.py --quick
 	$(BIN)/python bench/ph7_study.py --quick
 	$(BIN)/python bench/control_study.py --quick
+	$(BIN)/python bench/hold_study.py --quick
 	$(BIN)/python bench/feed_step_bound.py --quick
 
 ## What holds pH 7 ± 0.2 and what does not: controller and plant variants, table and bench/ph7-study.json.
@@ -54,6 +55,11 @@ ph7-study: $(STAMP)
 ## Strategies × inner structures × plants × seeds on experiment 1: table and bench/control-study.json.
 control-study: $(STAMP)
 	$(BIN)/python bench/control_study.py
+
+## How the shipped pilot controller holds pH 7 and 8.5 (the square wave's levels), and which plant and controller
+## features limit it: table and bench/hold-study.json.
+hold-study: $(STAMP)
+	$(BIN)/python bench/hold_study.py
 
 ## The least time any controller can keep the pH outside 7 ± 1 after the disturbance experiment's feed steps
 ## (an oracle driving the valves to their stops): bench/feed-step-bound.json.
