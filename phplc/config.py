@@ -306,6 +306,47 @@ class ValveCompensation(Model):
         "written (the valve's resolution: smaller moves do not move a stick-slip stem, they only wear the "
         "actuator); 0 and 100 % always pass",
     )
+    small_reversal_pct: float = Field(
+        0.0,
+        ge=0,
+        description="a reversal from this size up to min_reversal_pct is compensated once the command has stayed on "
+        "its far side for small_reversal_s; smaller ones (the command's own noise) stay in the play",
+    )
+    small_reversal_s: float = Field(
+        0.0,
+        ge=0,
+        description="how long a small reversal must last to be compensated, s (0: never): noise reverses a command "
+        "for a scan or two, a correction for good",
+    )
+    spans_stroke: bool = Field(
+        False,
+        description="the command's 0–100 % spans the stem's travel plus the play (command 0 closes the valve, 100 "
+        "opens it fully: rising, stem = (1 + b/100)·command − b; falling, (1 + b/100)·command), as the emulator's "
+        "valves are built; the compensation then inverts that exactly (false: the play is centred on the command)",
+    )
+    servo_s: float = Field(
+        0.0,
+        ge=0,
+        description="stem servo (phplc/control/positioner.py): move the stem to the wanted position as a "
+        "first-order response of this time constant, s, from the stem position readback (0: off); needs "
+        "actuator_open_s",
+    )
+    servo_deadband_pct: float = Field(
+        0.0,
+        ge=0,
+        description="stem errors up to this, % of stroke, are left to the compensation alone (the servo's gain would "
+        "only cycle the stem across the play)",
+    )
+    actuator_open_s: float = Field(
+        0.0, ge=0, description="the actuator's first-order lag opening, s (a step test on the stem readback)"
+    )
+    actuator_close_s: float | None = Field(None, gt=0, description="and closing, s (None: the same as opening)")
+
+    @model_validator(mode="after")
+    def _servo_needs_lags(self) -> ValveCompensation:
+        if self.servo_s > 0.0 and self.actuator_open_s <= 0.0:
+            raise ValueError("servo_s needs actuator_open_s (the actuator's lag the servo cancels)")
+        return self
 
     def to_params(self) -> ValveCompensationParams:
         return ValveCompensationParams(**self.model_dump())

@@ -80,6 +80,74 @@ def test_reversals_smaller_than_min_reversal_are_left_to_the_play() -> None:
     assert comp.step(50.6) == pytest.approx(49.6) and comp.direction == -1.0  # 0.6 back: reversed
 
 
+def test_a_small_reversal_that_lasts_is_compensated_and_noise_is_not() -> None:
+    """Under min_reversal a reversal of at least small_reversal reaches the stem once it has lasted small_reversal_s;
+    one that flips back sooner, or is smaller, stays in the play."""
+    comp = BacklashCompensator(2.0, min_reversal=1.0, small_reversal=0.01, small_reversal_s=2.0, initial=50.0)
+    comp.step(52.0, 0.1)
+    for _ in range(19):  # 1.9 s on the far side: still the rising side
+        assert comp.step(51.95, 0.1) == pytest.approx(52.95) and comp.direction == 1.0
+    assert comp.step(51.95, 0.1) == pytest.approx(50.95) and comp.direction == -1.0  # 2 s: a correction
+    for k in range(100):  # noise: back across every few scans, never 2 s on one side
+        comp.step(51.95 + (0.02 if k % 10 < 5 else 0.0), 0.1)
+    assert comp.direction == -1.0
+    for _ in range(100):  # 0.005 back: below small_reversal, however long
+        assert comp.step(51.955, 0.1) == pytest.approx(50.955) and comp.direction == -1.0
+
+
+def test_a_small_first_move_that_lasts_chooses_its_side() -> None:
+    comp = BacklashCompensator(2.0, min_reversal=1.0, small_reversal=0.01, small_reversal_s=1.0, initial=50.0)
+    for _ in range(9):
+        assert comp.step(50.05, 0.1) == 50.05 and comp.direction == 0.0
+    assert comp.step(50.05, 0.1) == pytest.approx(51.05) and comp.direction == 1.0
+
+
+def test_spans_stroke_makes_the_stem_the_command_in_both_directions() -> None:
+    """Against the emulator's valve, whose command spans the stroke plus the play: the stem's target is the command
+    itself, from a settled valve's first move on, on every reversal, however small."""
+    walk = [*WALK, 50.01, 50.0, 50.003, 49.9995, 50.0, 25.0, 25.001]
+    valve = Valve(ValveParams(deadband_pct=PLAY, resolution_pct=0.0), position_pct=walk[0])
+    comp = BacklashCompensator(PLAY, spans_stroke=True, initial=walk[0])
+    for c in walk:
+        valve.set_command(comp.step(c))
+        assert valve.target_pct == pytest.approx(c, abs=1e-9)
+
+
+def test_without_spans_stroke_the_first_move_jumps_and_the_directions_disagree() -> None:
+    """What spans_stroke removes, measured on the same valve. With the play in command units the centred inverse
+    agrees in both directions but maps a command c to the stem (1 + b/100)·c − b/2, so a settled valve away from
+    50 % jumps on its first move (0.6 % at the acid valve's 25 %); with the play in stem units the two directions
+    also land b²/100 apart."""
+    valve = Valve(ValveParams(deadband_pct=PLAY, resolution_pct=0.0), position_pct=25.0)
+    comp = BacklashCompensator(PLAY_IN_COMMAND_UNITS, initial=25.0)
+    valve.set_command(comp.step(24.99))
+    assert valve.target_pct == pytest.approx((1.0 + PLAY / 100.0) * 24.99 - PLAY / 2.0, abs=1e-9)
+    assert 25.0 - valve.target_pct > 0.6
+    valve = Valve(ValveParams(deadband_pct=PLAY, resolution_pct=0.0), position_pct=50.0)
+    comp = BacklashCompensator(PLAY, initial=50.0)
+    valve.set_command(comp.step(52.0))
+    rising = valve.target_pct
+    valve.set_command(comp.step(55.0))
+    valve.set_command(comp.step(52.0))  # the same command, reached falling
+    assert abs(valve.target_pct - rising) == pytest.approx(PLAY * PLAY / 100.0, rel=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    width=st.floats(0.0, 10.0),
+    history=st.lists(st.floats(0.0, 100.0), min_size=1, max_size=20),
+    written=st.floats(0.0, 100.0),
+)
+def test_spans_stroke_track_returns_the_command_that_writes_what_was_written(
+    width: float, history: list[float], written: float
+) -> None:
+    comp = BacklashCompensator(width, spans_stroke=True, initial=history[0])
+    for c in history:
+        comp.step(c)
+    equivalent = comp.track(written)
+    assert comp.step(equivalent) == pytest.approx(written, abs=1e-9)
+
+
 def test_moves_smaller_than_min_step_are_held_until_they_add_up() -> None:
     comp = BacklashCompensator(0.0, min_step=0.4, initial=50.0)
     assert [comp.step(c) for c in (50.1, 50.3, 49.7, 50.45, 50.5, 50.2)] == [50.0, 50.0, 50.0, 50.45, 50.45, 50.45]
@@ -137,7 +205,18 @@ def test_track_returns_the_command_that_writes_what_was_written(
 
 
 @pytest.mark.parametrize(
-    "bad", [{"backlash_pct": -1.0}, {"backlash_pct": 60.0}, {"min_reversal_pct": -0.1}, {"min_step_pct": -0.1}]
+    "bad",
+    [
+        {"backlash_pct": -1.0},
+        {"backlash_pct": 60.0},
+        {"min_reversal_pct": -0.1},
+        {"min_step_pct": -0.1},
+        {"small_reversal_pct": -0.1},
+        {"small_reversal_s": -1.0},
+        {"servo_s": -1.0},
+        {"servo_deadband_pct": -1.0},
+        {"actuator_close_s": 0.0},
+    ],
 )
 def test_config_errors_name_the_key(bad: dict[str, float]) -> None:
     data = load_config(EMULATOR_TOML).model_dump(mode="json")
@@ -145,6 +224,14 @@ def test_config_errors_name_the_key(bad: dict[str, float]) -> None:
     with pytest.raises(ConfigError) as err:
         parse_config(data, "t")
     assert f"valves.base.{next(iter(bad))}" in str(err.value)
+
+
+def test_a_servo_without_the_actuators_lag_is_refused_naming_the_valve() -> None:
+    data = load_config(EMULATOR_TOML).model_dump(mode="json")
+    data["valves"]["acid"]["servo_s"] = 2.0
+    with pytest.raises(ConfigError) as err:
+        parse_config(data, "t")
+    assert "valves.acid" in str(err.value) and "actuator_open_s" in str(err.value)
 
 
 def test_the_strategy_writes_compensated_commands_and_records_the_loops_own() -> None:

@@ -29,6 +29,8 @@ def test_shipped_configs_are_valid(name: str) -> None:
     out = run_cli("check-config", str(ROOT / "config" / name))
     assert out.returncode == 0, out.stderr
     assert "strategy hybrid" in out.stdout
+    servo = "stem servo acid 2.0 s against actuator lags 48.1/38.5 s" in out.stdout
+    assert servo == (cfg.valves.acid.servo_s > 0.0) == (name == "pilot-ideal-tuned.toml")
 
 
 def test_plc_example_is_realistic() -> None:

@@ -181,6 +181,10 @@ def test_issue_scenario_on_its_own_plant(name: str, tmp_path: Path) -> None:
     if name == "ideal-hour":  # the targets themselves, on the short run: config/pilot-ideal-tuned.toml holds 7
         assert doc["config"] == "pilot-ideal-tuned.toml"
         assert m["time_in_7pm1_pct"] >= 99.0 and m["time_in_band_pct"] >= 90.0
+    if name == "ideal-step":  # the whole run: the step back from 10 lands at 7 (the stem servo, docs/strategy.md)
+        assert doc["config"] == "pilot-ideal-tuned.toml"
+        assert [t["met"] for t in doc["targets"]] == [True]
+        assert m["steps"][1]["settle_time_s"] <= 90.0 and m["steps"][1]["overshoot_ph"] <= 0.3
     if name in ("hs-buffer", "hs-acid"):
         assert [d["at_s"] for d in m["disturbances"]] == [300.0]
         assert doc["recovery_band_ph"] == 0.1

@@ -448,6 +448,33 @@ def test_play_loops_until_stopped(run: Run) -> None:
     assert pb.wait(5.0) and pb.error is None
 
 
+def test_the_valve_chain_verifies_bit_for_bit(tmp_path: Path) -> None:
+    """The stem servo (from the recorded readbacks), the exact inverse of a play spanning the stroke and the
+    time-gated small reversals re-run from the log to the last bit."""
+    valve = {
+        "backlash_pct": 2.5,
+        "spans_stroke": True,
+        "min_reversal_pct": 1.0,
+        "small_reversal_pct": 0.002,
+        "small_reversal_s": 2.0,
+        "servo_s": 2.0,
+        "servo_deadband_pct": 1e-4,
+        "actuator_open_s": 48.1,
+        "actuator_close_s": 38.5,
+    }
+    changed = record(
+        tmp_path,
+        15.0,
+        flow_loops={"structure": "direct"},
+        valves={"acid": valve, "base": valve},
+        setpoint={"schedule": [{"at_s": 5.0, "ph": 8.0}]},
+    )
+    result = verify(open_log(changed.files))
+    assert result.divergence is None and result.scans_verified == 150
+    written = [s["acid_valve"] for s in changed.scans]
+    assert max(written) - min(written) > 1.0  # the servo moved the valve
+
+
 @pytest.mark.parametrize("structure", ["pid", "trim", "direct"])
 @pytest.mark.parametrize("kind", ["hybrid", "fuzzy", "pid", "model"])
 def test_every_strategy_and_inner_structure_verifies_bit_for_bit(tmp_path: Path, kind: str, structure: str) -> None:

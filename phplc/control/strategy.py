@@ -35,6 +35,7 @@ from .inner import FlowLoopsParams, InnerOutput, LeadLag, ValveFeedforward, make
 from .invariant import InvariantObserver, ModelParams
 from .perscan import per_scan
 from .pid import PidOutput, PidParams, make_pid
+from .positioner import make_servo
 from .titration import excess_base, titration_slope
 
 NAN = math.nan
@@ -565,6 +566,8 @@ class Strategy:
         self._valves = self.inner.valves  # before backlash compensation
         self.acid_comp = make_compensator(params.valves.acid, self._valves[0])
         self.base_comp = make_compensator(params.valves.base, self._valves[1])
+        self.acid_servo = make_servo(params.valves.acid)
+        self.base_servo = make_servo(params.valves.base)
 
     @property
     def initial_valves(self) -> tuple[float, float]:
@@ -627,7 +630,12 @@ class Strategy:
             self._start(x)
         if applied is not None:
             # What the loops must continue from is the command that, compensated, writes what was applied.
-            self._valves = (self.acid_comp.track(applied[0]), self.base_comp.track(applied[1]))
+            acid, base = self.acid_comp.track(applied[0]), self.base_comp.track(applied[1])
+            if self.acid_servo is not None:
+                acid = self.acid_servo.track(acid, x.acid_valve_position)
+            if self.base_servo is not None:
+                base = self.base_servo.track(base, x.base_valve_position)
+            self._valves = (acid, base)
             self.inner.track(*self._valves)
         c1 = c2 = NAN
         if self.ff is not None:
@@ -683,9 +691,14 @@ class Strategy:
         self._valves = (inner.acid_valve, inner.base_valve)
         if self._open_loop:
             acid_sp = base_sp = NAN
+        acid_valve, base_valve = inner.acid_valve, inner.base_valve
+        if self.acid_servo is not None:
+            acid_valve = self.acid_servo.step(acid_valve, x.acid_valve_position)
+        if self.base_servo is not None:
+            base_valve = self.base_servo.step(base_valve, x.base_valve_position)
         return StrategyOutput(
-            acid_valve=self.acid_comp.step(inner.acid_valve),
-            base_valve=self.base_comp.step(inner.base_valve),
+            acid_valve=self.acid_comp.step(acid_valve, dt),
+            base_valve=self.base_comp.step(base_valve, dt),
             fuzzy_output=u,
             base_share=share,
             feedforward_share=self._ff_share,
