@@ -54,6 +54,19 @@ TRIM_LEAD = {**TRIM, "valve_lead_s": 48.0}
 #: 100 s against what the meters should read 13 s after a move (their 10 s damping and the line's 2.9 s dead time).
 TRIM_TUNED = {**TRIM_LEAD, "valve_lead_lag_s": 5.0, "trim_ti_s": 100.0, "trim_meter_lag_s": 13.0}
 DIRECT = {"structure": "direct"}
+#: config/pilot-ideal-tuned.toml's valve chain on the pilot's valves (which also have 0.4 % stick-slip): the exact
+#: inverse of the stretched play, small reversals after 2 s, the stem servo at 2 s against the actuators' lags
+_CHAIN = {
+    "spans_stroke": True,
+    "min_reversal_pct": 1.0,
+    "small_reversal_pct": 0.002,
+    "small_reversal_s": 2.0,
+    "servo_s": 2.0,
+    "servo_deadband_pct": 1e-4,
+    "actuator_open_s": 48.1,
+    "actuator_close_s": 38.5,
+}
+STEM_SERVO = {"valves": {"acid": _CHAIN, "base": _CHAIN}}
 FF_OFF = {"feedforward": {"enabled": False}}
 
 
@@ -78,6 +91,7 @@ VARIANTS: dict[str, dict[str, Any] | str] = {
     "hybrid, trim + valve lead 48 s": {"flow_loops": TRIM_LEAD},
     "hybrid, trim + lead + meter lag 13 s": {"flow_loops": TRIM_TUNED},
     "hybrid, direct": {"flow_loops": DIRECT},
+    "hybrid, trim + stem servo": {"flow_loops": TRIM, **STEM_SERVO},
     "fuzzy-only": {"strategy": {"kind": "fuzzy"}},
     "pid strategy": {"strategy": {"kind": "pid"}, "flow_loops": PID},
     "hybrid, pid, belief −50 %": belief("hybrid", 0.0095),
@@ -93,7 +107,14 @@ VARIANTS: dict[str, dict[str, Any] | str] = {
 }
 
 #: rows about what only the buffered pilot has (its carbonate, its stick-slip valves)
-PILOT_ONLY = {"belief −50 %", "belief +50 %", "no carbonate model", "every move written", "no estimate"}
+PILOT_ONLY = {
+    "belief −50 %",
+    "belief +50 %",
+    "no carbonate model",
+    "every move written",
+    "no estimate",
+    "trim + stem servo",  # pilot-ideal's shipped valve chain already
+}
 #: rows that on the pilot repeat its shipped config
 IDEAL_ONLY = {"hybrid, pid"}
 

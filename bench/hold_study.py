@@ -70,6 +70,21 @@ VALVES_FINE = _both_lines("valve", "resolution_pct", 0.0)
 NO_PLAY = _both_lines("valve", "deadband_pct", 0.0)
 #: the compensator inverts every reversal and writes every move (config/emulator.toml: 1 % and 0.4 %)
 NO_GATES = {"valves": {v: {"min_reversal_pct": 0.0, "min_step_pct": 0.0} for v in ("acid", "base")}}
+#: config/pilot-ideal-tuned.toml's valve chain with the pilot's 0.4 % step, on the trim structure (docs/strategy.md,
+#: "Placing a stem to a thousandth of a percent")
+_CHAIN = {
+    "spans_stroke": True,
+    "small_reversal_pct": 0.002,
+    "small_reversal_s": 2.0,
+    "servo_s": 2.0,
+    "servo_deadband_pct": 1e-4,
+    "actuator_open_s": 48.1,
+    "actuator_close_s": 38.5,
+}
+STEM_SERVO = {
+    "flow_loops": {"structure": "trim", "valve_lead_s": 0.0, "trim_ti_s": 300.0, "trim_meter_lag_s": 0.0},
+    "valves": {"acid": _CHAIN, "base": _CHAIN},
+}
 NO_COMPENSATION = {
     "valves": {v: {"backlash_pct": 0.0, "min_reversal_pct": 0.0, "min_step_pct": 0.0} for v in ("acid", "base")}
 }
@@ -82,6 +97,7 @@ VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "cells noise-free": (CELLS_QUIET, {}),
     "valves without stick-slip": (VALVES_FINE, {}),
     "compensator without gates": ({}, NO_GATES),
+    "trim + stem servo": ({}, STEM_SERVO),
     "instruments noise-free": (INSTRUMENTS_QUIET, {}),
     "noise-free, no stick-slip": (_merged(INSTRUMENTS_QUIET, VALVES_FINE), {}),
     "noise-free, no stick-slip, no gates": (_merged(INSTRUMENTS_QUIET, VALVES_FINE), NO_GATES),
