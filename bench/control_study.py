@@ -54,19 +54,22 @@ TRIM_LEAD = {**TRIM, "valve_lead_s": 48.0}
 #: 100 s against what the meters should read 13 s after a move (their 10 s damping and the line's 2.9 s dead time).
 TRIM_TUNED = {**TRIM_LEAD, "valve_lead_lag_s": 5.0, "trim_ti_s": 100.0, "trim_meter_lag_s": 13.0}
 DIRECT = {"structure": "direct"}
-#: config/pilot-ideal-tuned.toml's valve chain on the pilot's valves (which also have 0.4 % stick-slip): the exact
-#: inverse of the stretched play, small reversals after 2 s, the stem servo at 2 s against the actuators' lags
-_CHAIN = {
-    "spans_stroke": True,
-    "min_reversal_pct": 1.0,
-    "small_reversal_pct": 0.002,
-    "small_reversal_s": 2.0,
-    "servo_s": 2.0,
-    "servo_deadband_pct": 1e-4,
-    "actuator_open_s": 48.1,
-    "actuator_close_s": 38.5,
-}
-STEM_SERVO = {"valves": {"acid": _CHAIN, "base": _CHAIN}}
+
+
+def stem_servo_chain() -> dict[str, Any]:
+    """config/pilot-ideal-tuned.toml's valve chain (the exact inverse of the stretched play, small reversals after
+    2 s, the stem servo at 2 s against the actuators' lags) with the pilot's 0.4 % step for its stick-slip valves."""
+    valves = load_config(ROOT / "config" / "pilot-ideal-tuned.toml").model_dump(mode="json")["valves"]
+    pilot = load_config(ROOT / "config" / "emulator.toml").valves
+    return {
+        "valves": {
+            "acid": {**valves["acid"], "min_step_pct": pilot.acid.min_step_pct},
+            "base": {**valves["base"], "min_step_pct": pilot.base.min_step_pct},
+        }
+    }
+
+
+STEM_SERVO = stem_servo_chain()
 FF_OFF = {"feedforward": {"enabled": False}}
 
 

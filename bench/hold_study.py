@@ -43,6 +43,8 @@ from plant_emulator.titrate import pilot_streams  # noqa: E402
 from plant_emulator.titration import band_width, share_curve  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "bench"))
+import control_study  # noqa: E402
+from control_study import TRIM  # noqa: E402
 from inprocess import scan  # noqa: E402
 
 DT = 0.1
@@ -70,21 +72,8 @@ VALVES_FINE = _both_lines("valve", "resolution_pct", 0.0)
 NO_PLAY = _both_lines("valve", "deadband_pct", 0.0)
 #: the compensator inverts every reversal and writes every move (config/emulator.toml: 1 % and 0.4 %)
 NO_GATES = {"valves": {v: {"min_reversal_pct": 0.0, "min_step_pct": 0.0} for v in ("acid", "base")}}
-#: config/pilot-ideal-tuned.toml's valve chain with the pilot's 0.4 % step, on the trim structure (docs/strategy.md,
-#: "Placing a stem to a thousandth of a percent")
-_CHAIN = {
-    "spans_stroke": True,
-    "small_reversal_pct": 0.002,
-    "small_reversal_s": 2.0,
-    "servo_s": 2.0,
-    "servo_deadband_pct": 1e-4,
-    "actuator_open_s": 48.1,
-    "actuator_close_s": 38.5,
-}
-STEM_SERVO = {
-    "flow_loops": {"structure": "trim", "valve_lead_s": 0.0, "trim_ti_s": 300.0, "trim_meter_lag_s": 0.0},
-    "valves": {"acid": _CHAIN, "base": _CHAIN},
-}
+#: the stem servo chain on the trim structure (docs/strategy.md, "Placing a stem to a thousandth of a percent")
+STEM_SERVO = {"flow_loops": TRIM, **control_study.STEM_SERVO}
 NO_COMPENSATION = {
     "valves": {v: {"backlash_pct": 0.0, "min_reversal_pct": 0.0, "min_step_pct": 0.0} for v in ("acid", "base")}
 }

@@ -23,7 +23,7 @@ from mcap.writer import CompressionType, Writer
 from pymodbus.client import ModbusTcpClient
 
 from phplc.cli.main import main as cli_main
-from phplc.config import INPUT_ROLES, Config
+from phplc.config import INPUT_ROLES, Config, load_config
 from phplc.log.reader import iter_messages
 from phplc.log.schemas import channels
 from phplc.ops.service import Service
@@ -451,22 +451,13 @@ def test_play_loops_until_stopped(run: Run) -> None:
 def test_the_valve_chain_verifies_bit_for_bit(tmp_path: Path) -> None:
     """The stem servo (from the recorded readbacks), the exact inverse of a play spanning the stroke and the
     time-gated small reversals re-run from the log to the last bit."""
-    valve = {
-        "backlash_pct": 2.5,
-        "spans_stroke": True,
-        "min_reversal_pct": 1.0,
-        "small_reversal_pct": 0.002,
-        "small_reversal_s": 2.0,
-        "servo_s": 2.0,
-        "servo_deadband_pct": 1e-4,
-        "actuator_open_s": 48.1,
-        "actuator_close_s": 38.5,
-    }
+    valves = load_config(ROOT / "config" / "pilot-ideal-tuned.toml").model_dump(mode="json")["valves"]
+    assert valves["acid"]["servo_s"] > 0.0 and valves["base"]["spans_stroke"]
     changed = record(
         tmp_path,
         15.0,
         flow_loops={"structure": "direct"},
-        valves={"acid": valve, "base": valve},
+        valves=valves,
         setpoint={"schedule": [{"at_s": 5.0, "ph": 8.0}]},
     )
     result = verify(open_log(changed.files))
