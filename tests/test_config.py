@@ -30,7 +30,7 @@ def test_shipped_configs_are_valid(name: str) -> None:
     assert out.returncode == 0, out.stderr
     assert "strategy hybrid" in out.stdout
     servo = "stem servo acid 2.0 s against actuator lags 48.1/38.5 s" in out.stdout
-    assert servo == (cfg.valves.acid.servo_s > 0.0) == (name == "pilot-ideal-tuned.toml")
+    assert servo == (cfg.valves.acid.servo_s > 0.0) == (name in ("pilot-ideal-tuned.toml", "pilot-servo.toml"))
 
 
 def test_plc_example_is_realistic() -> None:
@@ -46,6 +46,7 @@ def test_plc_example_is_realistic() -> None:
         ("emulator.toml", "pilot"),
         ("pilot-ideal.toml", "pilot-ideal"),
         ("pilot-ideal-tuned.toml", "pilot-ideal"),
+        ("pilot-servo.toml", "pilot"),
         ("henson-seborg.toml", "henson-seborg"),
     ],
 )
