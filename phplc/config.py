@@ -287,7 +287,8 @@ class FlowLoopsConfig(Model):
 
 
 class ValveCompensation(Model):
-    """What the controller knows about one control valve's play (see phplc/control/backlash.py)."""
+    """What the controller knows about one control valve: its play, its resolution and its actuator (see
+    phplc/control/backlash.py and phplc/control/positioner.py)."""
 
     backlash_pct: float = Field(
         0.0,
