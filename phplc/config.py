@@ -350,7 +350,8 @@ class ValveCompensation(Model):
         return self
 
     def to_params(self) -> ValveCompensationParams:
-        return ValveCompensationParams(**self.model_dump())
+        close_s = self.actuator_open_s if self.actuator_close_s is None else self.actuator_close_s
+        return ValveCompensationParams(**{**self.model_dump(), "actuator_close_s": close_s})
 
 
 class ValvesConfig(Model):

@@ -132,22 +132,6 @@ def test_without_spans_stroke_the_first_move_jumps_and_the_directions_disagree()
     assert abs(valve.target_pct - rising) == pytest.approx(PLAY * PLAY / 100.0, rel=1e-9)
 
 
-@settings(max_examples=200, deadline=None)
-@given(
-    width=st.floats(0.0, 10.0),
-    history=st.lists(st.floats(0.0, 100.0), min_size=1, max_size=20),
-    written=st.floats(0.0, 100.0),
-)
-def test_spans_stroke_track_returns_the_command_that_writes_what_was_written(
-    width: float, history: list[float], written: float
-) -> None:
-    comp = BacklashCompensator(width, spans_stroke=True, initial=history[0])
-    for c in history:
-        comp.step(c)
-    equivalent = comp.track(written)
-    assert comp.step(equivalent) == pytest.approx(written, abs=1e-9)
-
-
 def test_moves_smaller_than_min_step_are_held_until_they_add_up() -> None:
     comp = BacklashCompensator(0.0, min_step=0.4, initial=50.0)
     assert [comp.step(c) for c in (50.1, 50.3, 49.7, 50.45, 50.5, 50.2)] == [50.0, 50.0, 50.0, 50.45, 50.45, 50.45]
@@ -191,13 +175,14 @@ def test_zero_width_is_the_identity() -> None:
 @given(
     width=st.floats(0.0, 10.0),
     min_step=st.sampled_from([0.0, 0.4]),
+    spans_stroke=st.booleans(),
     history=st.lists(st.floats(0.0, 100.0), min_size=1, max_size=20),
     written=st.floats(0.0, 100.0),
 )
 def test_track_returns_the_command_that_writes_what_was_written(
-    width: float, min_step: float, history: list[float], written: float
+    width: float, min_step: float, spans_stroke: bool, history: list[float], written: float
 ) -> None:
-    comp = BacklashCompensator(width, min_step=min_step, initial=history[0])
+    comp = BacklashCompensator(width, min_step=min_step, spans_stroke=spans_stroke, initial=history[0])
     for c in history:
         comp.step(c)
     equivalent = comp.track(written)

@@ -63,11 +63,10 @@ def summary(cfg: Config) -> str:
     lines.append(f"  flow PID acid Kp {al.kp} Ki {al.ki} Kd {al.kd}; base Kp {bl.kp} Ki {bl.ki} Kd {bl.kd}")
     va, vb = cfg.valves.acid, cfg.valves.base
     lines.append(f"  backlash compensation acid {va.backlash_pct} %, base {vb.backlash_pct} %")
-    for name, v in (("acid", va), ("base", vb)):
+    for name, v in (("acid", va.to_params()), ("base", vb.to_params())):
         if v.servo_s > 0.0:
-            close = v.actuator_open_s if v.actuator_close_s is None else v.actuator_close_s
             lines.append(
-                f"  stem servo {name} {v.servo_s} s against actuator lags {v.actuator_open_s}/{close} s"
+                f"  stem servo {name} {v.servo_s} s against actuator lags {v.actuator_open_s}/{v.actuator_close_s} s"
                 f" (deadband {v.servo_deadband_pct} %)"
             )
     s = cfg.safety

@@ -50,7 +50,7 @@ class ValveCompensationParams:
     servo_s: float = 0.0
     servo_deadband_pct: float = 0.0
     actuator_open_s: float = 0.0
-    actuator_close_s: float | None = None
+    actuator_close_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -60,5 +60,4 @@ def make_servo(p: ValveCompensationParams) -> StemServo | None:
     """The valve's servo, or None when ``servo_s`` is 0 (off)."""
     if p.servo_s <= 0.0:
         return None
-    close_s = p.actuator_open_s if p.actuator_close_s is None else p.actuator_close_s
-    return StemServo(p.servo_s, p.actuator_open_s, close_s, p.servo_deadband_pct)
+    return StemServo(p.servo_s, p.actuator_open_s, p.actuator_close_s, p.servo_deadband_pct)
