@@ -4,15 +4,38 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test test-fast lint typecheck check bench bench-smoke ph7-study control-study hold-study feed-step-bound experiments clean
+.PHONY: setup lock test-newest run test test-fast lint typecheck check bench bench-smoke ph7-study control-study hold-study feed-step-bound experiments clean
 
-$(STAMP): pyproject.toml
+# Everything from the hashed lock (requirements.lock: pip itself, the build backend, every runtime and dev
+# dependency, exact versions), then the project alone with --no-deps: nothing is resolved on a new box.
+$(STAMP): requirements.lock pyproject.toml
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install --progress-bar off --require-hashes -r requirements.lock
+	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 setup: $(STAMP)
+
+## Regenerate requirements.lock from pyproject.toml (all extras) with pip-tools, for CPython 3.11 on linux x86_64.
+## An upgrade: `make lock`, then `make check` and `make test-newest`, and commit the lock with the results.
+LOCK_VENV := build/lock-venv
+lock:
+	$(PY) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/python -m pip install -q --upgrade pip 'pip-tools>=7.4'
+	printf 'pip\nsetuptools>=77\nwheel\n' | CUSTOM_COMPILE_COMMAND="make lock" $(LOCK_VENV)/bin/pip-compile -q \
+	  --generate-hashes --allow-unsafe --no-emit-index-url --no-emit-find-links --strip-extras --upgrade \
+	  --extra dev --extra plot --extra bench -o requirements.lock pyproject.toml -
+
+## The whole suite on the newest versions pyproject.toml admits, in a venv of its own (not CI's gate: it tells
+## whether the next lock would pass).
+NEWEST := build/venv-newest
+test-newest:
+	rm -rf $(NEWEST)
+	$(PY) -m venv $(NEWEST)
+	$(NEWEST)/bin/python -m pip install -q --upgrade pip
+	$(NEWEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e '.[dev,plot,bench]'
+	$(NEWEST)/bin/python -m pip list --format=freeze | grep -iE '^(pymodbus|numpy|pydantic|structlog|mcap|prometheus.client)=='
+	$(NEWEST)/bin/pytest -q
 
 ## The main job: the controller against the emulator over Modbus TCP (lockstep), recorded to logs/.
 run: $(STAMP)
