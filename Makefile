@@ -16,15 +16,19 @@ $(STAMP): requirements.lock pyproject.toml
 
 setup: $(STAMP)
 
-## Regenerate requirements.lock from pyproject.toml (all extras) with pip-tools, for CPython 3.11 on linux x86_64.
-## An upgrade: `make lock`, then `make check` and `make test-newest`, and commit the lock with the results.
+## Regenerate the locks from pyproject.toml with pip-tools, for CPython 3.11 on linux x86_64: requirements.lock
+## (every extra: what make setup, the tests and CI install) and requirements-runtime.lock (the service alone, the
+## same versions: what deploy/install.sh installs). An upgrade: `make lock`, then `make check`, `make test-newest`,
+## and commit the locks with the results.
 LOCK_VENV := build/lock-venv
+COMPILE := CUSTOM_COMPILE_COMMAND="make lock" $(LOCK_VENV)/bin/pip-compile -q --generate-hashes --allow-unsafe \
+  --no-emit-index-url --no-emit-find-links --strip-extras
 lock:
 	$(PY) -m venv $(LOCK_VENV)
 	$(LOCK_VENV)/bin/python -m pip install -q --upgrade pip 'pip-tools>=7.4'
-	printf 'pip\nsetuptools>=77\nwheel\n' | CUSTOM_COMPILE_COMMAND="make lock" $(LOCK_VENV)/bin/pip-compile -q \
-	  --generate-hashes --allow-unsafe --no-emit-index-url --no-emit-find-links --strip-extras --upgrade \
-	  --extra dev --extra plot --extra bench -o requirements.lock pyproject.toml -
+	printf 'pip\nsetuptools>=77\nwheel\n' | $(COMPILE) --upgrade --extra dev --extra plot --extra bench \
+	  -o requirements.lock pyproject.toml -
+	printf 'pip\nsetuptools>=77\nwheel\n' | $(COMPILE) -c requirements.lock -o requirements-runtime.lock pyproject.toml -
 
 ## The whole suite on the newest versions pyproject.toml admits, in a venv of its own (not CI's gate: it tells
 ## whether the next lock would pass).

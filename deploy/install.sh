@@ -1,5 +1,6 @@
 #!/bin/sh
-# Install phplc as a systemd service: a virtualenv under $PREFIX with the package from this source tree, the unit
+# Install phplc as a systemd service: a virtualenv under $PREFIX with the package from this source tree and its
+# dependencies from the hashed lock requirements-runtime.lock, the unit
 # files, example configs (never overwriting existing ones) and docs/deploy.md. Prints what it does.
 #
 #   sudo deploy/install.sh                           # onto this machine, then: systemctl daemon-reload
@@ -9,7 +10,8 @@
 #   DESTDIR    staging root, default empty (install into /)
 #   PREFIX     install prefix, default /opt/phplc (the unit files expect /opt/phplc/venv/bin/phplc)
 #   PYTHON     interpreter for the virtualenv (>= 3.11, with the venv module), default python3
-#   PIP_ARGS   extra pip install arguments, e.g. "--no-index --find-links /media/wheels" on an offline site
+#   PIP_ARGS   extra pip install arguments, e.g. "--no-index --find-links /media/wheels" on an offline site (the
+#              wheels must be the locked versions: their hashes are checked)
 #
 # A virtualenv is not relocatable: with DESTDIR set, the entry points' #! lines and the activate scripts are
 # rewritten to the final $PREFIX path, and the venv links to this machine's $PYTHON, which the target must have
@@ -22,6 +24,7 @@ PYTHON=${PYTHON:-python3}
 PIP_ARGS=${PIP_ARGS:-}
 
 SRC=$(cd "$(dirname "$0")/.." && pwd)
+LOCK="$SRC/requirements-runtime.lock"
 VENV="$DESTDIR$PREFIX/venv"
 UNITS="$DESTDIR/etc/systemd/system"
 CONF="$DESTDIR/etc/phplc"
@@ -51,9 +54,16 @@ command -v "$PYTHON" >/dev/null 2>&1 ||
 
 say "virtualenv $VENV ($("$PYTHON" -c 'import sys; print(sys.executable, sys.version.split()[0])'))"
 "$PYTHON" -m venv "$VENV"
-say "pip install $SRC${PIP_ARGS:+ ($PIP_ARGS)}"
+# Exactly the tested bits: every dependency (pip and the build backend too) from the hashed runtime lock, then
+# phplc itself with --no-deps, so nothing is resolved here and a dependency's new release changes nothing.
+say "pip install --require-hashes -r $LOCK${PIP_ARGS:+ ($PIP_ARGS)}"
 # shellcheck disable=SC2086  # PIP_ARGS is a list of words
-"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check $PIP_ARGS "$SRC"
+"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --require-hashes $PIP_ARGS -r "$LOCK"
+say "pip install --no-deps $SRC"
+# shellcheck disable=SC2086
+"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation $PIP_ARGS "$SRC"
+"$VENV/bin/python" -m pip list --format=freeze | grep -iE '^(phplc|pymodbus|numpy|pydantic|structlog|mcap)==' |
+    sed 's/^/install:   /'
 
 if [ -n "$DESTDIR" ]; then
     final="$PREFIX/venv"

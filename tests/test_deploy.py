@@ -14,7 +14,6 @@ import shlex
 import shutil
 import subprocess
 import sys
-import sysconfig
 from pathlib import Path
 
 import pytest
@@ -251,11 +250,9 @@ def test_every_system_call_of_a_closed_loop_run_passes_the_units_filter(tmp_path
 def test_install_into_a_scratch_root(tmp_path: Path) -> None:
     """deploy/install.sh with DESTDIR: the venv, the units, the configs (an existing one kept), no systemctl.
 
-    By default pip installs phplc itself (built from this tree, not editable) with ``--no-deps``, and the
-    dependencies come from this test's own environment through a .pth file: that checks the installer and the
-    package, not dependency resolution. ``PHPLC_INSTALL_TEST=full`` installs everything from the index (~30 s).
+    The dependencies come from the hashed runtime lock (from the pip cache once warm) and phplc itself, built from
+    this tree, with ``--no-deps``: the installed versions are exactly the locked ones.
     """
-    full = os.environ.get("PHPLC_INSTALL_TEST") == "full"
     root = tmp_path / "root"
     conf = root / "etc" / "phplc"
     conf.mkdir(parents=True)
@@ -270,7 +267,7 @@ def test_install_into_a_scratch_root(tmp_path: Path) -> None:
         "DESTDIR": str(root),
         "PREFIX": "/opt/phplc",
         "PYTHON": sys.executable,
-        "PIP_ARGS": "" if full else "--no-deps",
+        "PIP_ARGS": "",
         "PATH": f"{fake_bin}:{os.environ['PATH']}",
     }
     out = subprocess.run(["sh", str(DEPLOY / "install.sh")], env=env, capture_output=True, text=True, timeout=600)
@@ -296,10 +293,16 @@ def test_install_into_a_scratch_root(tmp_path: Path) -> None:
     assert (conf / "emulator.toml").read_text() == (ROOT / "config" / "emulator.toml").read_text()
     # The entry points are written for the final location, not the staging root.
     assert (venv / "bin" / "phplc").read_text().splitlines()[0] == "#!/opt/phplc/venv/bin/python"
-    if not full:
-        site = next((venv / "lib").glob("python3.*/site-packages"))
-        (site / "zz-test-deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     py = str(venv / "bin" / "python")
+    freeze = subprocess.run([py, "-m", "pip", "list", "--format=freeze"], capture_output=True, text=True, timeout=120)
+
+    def norm(name: str) -> str:
+        return re.sub(r"[-_.]+", "-", name).lower()
+
+    have = {norm(n): v for n, v in (line.split("==") for line in freeze.stdout.split() if "==" in line)}
+    lock = (ROOT / "requirements-runtime.lock").read_text()
+    locked = {norm(n): v for n, v in re.findall(r"^([A-Za-z0-9_.-]+)==(\S+)", lock, re.M)}
+    assert len(locked) > 10 and all(have.get(n) == v for n, v in locked.items()), (locked, freeze.stdout)
 
     def installed(*argv: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run([py, *argv], capture_output=True, text=True, timeout=120, cwd=tmp_path)

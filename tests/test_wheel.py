@@ -1,9 +1,8 @@
 """The built wheel, installed into a fresh venv outside the source tree: every command must find its data there.
 
-``python -m build`` (sdist, then the wheel from the sdist, as a release does); the wheel goes into a venv created
-without pip (the test's own pip installs into it, ``--no-deps``), and the dependencies come from this test's
-environment through a .pth file: that checks the package, not dependency resolution. Then, from a directory
-outside the tree: ``plant-emulator serve --lockstep``, ``phplc run --config <the installed example> --clock
+``python -m build`` (sdist, then the wheel from the sdist, as a release does); the wheel goes into a fresh venv with
+its declared dependencies, the lock (requirements.lock) as constraints, so they are the tested versions. Then, from
+a directory outside the tree: ``plant-emulator serve --lockstep``, ``phplc run --config <the installed example> --clock
 lockstep --duration 60`` against it, and ``phplc experiment step --short``.
 """
 
@@ -13,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import sysconfig
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -40,20 +38,13 @@ def venv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     assert build.returncode == 0, build.stdout[-3000:] + build.stderr[-3000:]
     (wheel,) = dist.glob("phplc-*.whl")
     env_dir = work / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(env_dir)], check=True, timeout=120)
+    subprocess.run([sys.executable, "-m", "venv", str(env_dir)], check=True, timeout=120)
     py = env_dir / "bin" / "python"
-    pip = [sys.executable, "-m", "pip", "--python", str(py), "install", "--quiet", "--no-deps", str(wheel)]
-    subprocess.run([*pip, "--disable-pip-version-check"], check=True, timeout=300)
-    site = Path(
-        subprocess.run(
-            [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=60,
-        ).stdout.strip()
-    )
-    (site / "zz-test-deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    # The wheel with its dependencies, resolved by pip against the lock as constraints (the tested versions): that
+    # checks the wheel's own metadata too (a dependency it forgot to declare would be missing here).
+    pip = [str(py), "-m", "pip", "install", "--quiet", "--disable-pip-version-check"]
+    wanted = f"phplc[plot] @ {wheel.as_uri()}"  # plot: `phplc experiment` draws its report
+    subprocess.run([*pip, "-c", str(ROOT / "requirements.lock"), wanted], check=True, timeout=600)
     yield env_dir
 
 
