@@ -52,7 +52,7 @@ test: $(STAMP)
 ## edit–test loop; `make test` stays the full suite.
 FAST_TESTS := acidbase backlash calibration chemistry faults fuzzy imports inner invariant pid plant safety setpoint strategy tags
 test-fast: $(STAMP)
-	$(BIN)/pytest -q $(FAST_TESTS:%=tests/test_%.py)
+	$(BIN)/pytest -q -n 2 $(FAST_TESTS:%=tests/test_%.py)
 
 lint: $(STAMP)
 	$(BIN)/ruff check phplc plant_emulator tests bench
