@@ -3,7 +3,7 @@
 Runs every scenario of ``config/experiments/`` (``--short`` by default) through ``phplc experiment`` and hashes,
 per experiment, what the controller and the plant computed: every /scan record of every run's MCAP without the
 wall-clock fields (latency, execution time, missed and overrun counts), and the scored metrics and targets of
-``metrics.json``. Prints JSON: one hash per experiment and one over all of them.
+``metrics.json`` without the runs' wall time. Prints JSON: one hash per experiment and one over all of them.
 """
 
 from __future__ import annotations
@@ -21,8 +21,17 @@ sys.path.insert(0, str(ROOT))
 
 from phplc.log.reader import iter_messages  # noqa: E402
 
-#: /scan fields that measure the host, not the control: they differ from run to run.
+#: Fields that measure the host, not the control (they differ from run to run): in /scan, and in metrics.json.
 WALL_FIELDS = ("lat_ms", "exec_ms", "missed", "overruns")
+WALL_METRICS = ("wall_s",)
+
+
+def _without(obj: object, keys: tuple[str, ...]) -> object:
+    if isinstance(obj, dict):
+        return {k: _without(v, keys) for k, v in obj.items() if k not in keys}
+    if isinstance(obj, list):
+        return [_without(v, keys) for v in obj]
+    return obj
 
 
 def _canonical(obj: object) -> bytes:
@@ -37,7 +46,7 @@ def hash_run(out: Path) -> str:
             rec = {k: v for k, v in msg.data.items() if k not in WALL_FIELDS}
             h.update(_canonical(rec))
     metrics = json.loads((out / "metrics.json").read_text())
-    h.update(_canonical({"metrics": metrics["metrics"], "targets": metrics["targets"]}))
+    h.update(_canonical(_without({"metrics": metrics["metrics"], "targets": metrics["targets"]}, WALL_METRICS)))
     return h.hexdigest()
 
 
