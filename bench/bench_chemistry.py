@@ -17,9 +17,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from plant_emulator.acidbase import AcidBase, WeakAcid
-from plant_emulator.chemistry import K1_DEFAULT, K2_DEFAULT, KW_DEFAULT, ph
-from plant_emulator.config import load_config, resolve_plant
+from plant_emulator.chemistry.acidbase import AcidBase, WeakAcid
+from plant_emulator.chemistry.chemistry import K1_DEFAULT, K2_DEFAULT, KW_DEFAULT, ph
+from plant_emulator.devices.config import load_config, resolve_plant
 
 # Henson & Seborg 1994: acid (HNO3), buffer (NaHCO3) and base (NaOH + trace NaHCO3) streams as (Wa, Wb).
 HENSON_SEBORG = (

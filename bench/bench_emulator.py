@@ -14,7 +14,7 @@ from pathlib import Path
 
 from pymodbus.client import ModbusTcpClient
 
-from plant_emulator.process import EmulatorProcess
+from plant_emulator.tools.process import EmulatorProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -20,7 +20,7 @@ from pymodbus.client import ModbusTcpClient  # noqa: E402
 
 from phplc.config import Config, load_config, parse_config  # noqa: E402
 from phplc.ops.service import Service  # noqa: E402
-from plant_emulator.process import EmulatorProcess  # noqa: E402
+from plant_emulator.tools.process import EmulatorProcess  # noqa: E402
 
 
 def config(port: int, log_dir: Path, **scan: Any) -> Config:

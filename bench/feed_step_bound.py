@@ -28,10 +28,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from plant_emulator.config import load_config as load_plant  # noqa: E402
-from plant_emulator.config import resolve_plant  # noqa: E402
-from plant_emulator.params import PlantParams  # noqa: E402
-from plant_emulator.plant import Plant  # noqa: E402
+from plant_emulator.devices.config import load_config as load_plant  # noqa: E402
+from plant_emulator.devices.config import resolve_plant  # noqa: E402
+from plant_emulator.plants.params import PlantParams  # noqa: E402
+from plant_emulator.plants.plant import Plant  # noqa: E402
 
 NOMINAL = 0.052  # mol/L, config/plants/pilot.toml acid_line.feed_concentration_mol_l
 STEPS = [(1.0, 1.2), (1.2, 0.8)]  # acid feed, × nominal: the disturbance experiment's two steps

@@ -35,12 +35,12 @@ sys.path.insert(0, str(ROOT))
 
 from phplc.config import load_config, merge_patch, parse_config  # noqa: E402
 from phplc.engine.controller import Controller  # noqa: E402
-from plant_emulator.config import load_config as load_plant  # noqa: E402
-from plant_emulator.config import resolve_plant  # noqa: E402
-from plant_emulator.params import PlantParams  # noqa: E402
-from plant_emulator.plant import Plant  # noqa: E402
-from plant_emulator.titrate import pilot_streams  # noqa: E402
-from plant_emulator.titration import band_width, share_curve  # noqa: E402
+from plant_emulator.chemistry.titration import band_width, share_curve  # noqa: E402
+from plant_emulator.devices.config import load_config as load_plant  # noqa: E402
+from plant_emulator.devices.config import resolve_plant  # noqa: E402
+from plant_emulator.plants.params import PlantParams  # noqa: E402
+from plant_emulator.plants.plant import Plant  # noqa: E402
+from plant_emulator.tools.titrate import pilot_streams  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "bench"))
 import control_study  # noqa: E402

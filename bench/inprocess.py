@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from phplc.control.signals import ControllerInputs
 from phplc.engine.controller import Controller, ControllerOutputs
-from plant_emulator.plant import Plant
+from plant_emulator.plants.plant import Plant
 
 
 def scan(ctl: Controller, plant: Plant, t: float, dt: float) -> ControllerOutputs:

@@ -37,9 +37,9 @@ sys.path.insert(0, str(ROOT))
 
 from phplc.config import load_config, merge_patch, parse_config  # noqa: E402
 from phplc.engine.controller import Controller  # noqa: E402
-from plant_emulator.chemistry import ph as tank_ph  # noqa: E402
-from plant_emulator.params import PlantParams, load_plant_params  # noqa: E402
-from plant_emulator.plant import Plant  # noqa: E402
+from plant_emulator.chemistry.chemistry import ph as tank_ph  # noqa: E402
+from plant_emulator.plants.params import PlantParams, load_plant_params  # noqa: E402
+from plant_emulator.plants.plant import Plant  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "bench"))
 from inprocess import scan  # noqa: E402

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import structlog
 
-from .config import ConfigError, EmulatorConfig, load_config, load_scenarios, resolve_plant
-from .faults import ScenarioError, load_scenario
-from .hosting import make_plant, register_map
-from .params import PlantParams
+from .devices.config import ConfigError, EmulatorConfig, load_config, load_scenarios, resolve_plant
+from .devices.hosting import make_plant, register_map
+from .devices.server import EmulatorDevice, EmulatorServer
+from .plants.faults import ScenarioError, load_scenario
+from .plants.params import PlantParams
 from .resources import package_version
-from .server import EmulatorDevice, EmulatorServer
 
 EXIT_STATUS = """exit status:
   0  success (serve: stopped by SIGTERM/SIGINT)
@@ -137,7 +137,7 @@ def cmd_registers(args: argparse.Namespace) -> int:
 
 
 def cmd_relay_test(args: argparse.Namespace) -> int:
-    from .calibration import relay_test
+    from .plants.calibration import relay_test
 
     config = _load(args)
     if not isinstance(config.plant, PlantParams):
@@ -149,7 +149,7 @@ def cmd_relay_test(args: argparse.Namespace) -> int:
 
 
 def cmd_titrate(args: argparse.Namespace) -> int:
-    from . import titrate
+    from .tools import titrate
 
     names = args.plant or ["pilot"]
     results = []

@@ -9,10 +9,10 @@ from typing import Any
 import pytest
 
 from phplc.config import Config, load_config, merge_patch, parse_config
-from plant_emulator.params import PlantParams
-from plant_emulator.plant import Plant
-from plant_emulator.registers import ModbusMapSettings, RegisterMap
-from plant_emulator.server import EmulatorDevice, EmulatorServer, ThreadedEmulator
+from plant_emulator.devices.registers import ModbusMapSettings, RegisterMap
+from plant_emulator.devices.server import EmulatorDevice, EmulatorServer, ThreadedEmulator
+from plant_emulator.plants.params import PlantParams
+from plant_emulator.plants.plant import Plant
 
 ROOT = Path(__file__).resolve().parent.parent
 EMULATOR_TOML = ROOT / "config" / "emulator.toml"

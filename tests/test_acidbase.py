@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from plant_emulator import chemistry
-from plant_emulator.acidbase import SYSTEMS, AcidBase, WeakAcid
-from plant_emulator.reagents import REAGENTS, chemistry_for, recipe_state
+from plant_emulator.chemistry import chemistry
+from plant_emulator.chemistry.acidbase import SYSTEMS, AcidBase, WeakAcid
+from plant_emulator.chemistry.reagents import REAGENTS, chemistry_for, recipe_state
 
 from .test_chemistry import GRID, steep_points
 

@@ -23,8 +23,8 @@ from phplc.control.pid import tyreus_luyben, ziegler_nichols
 from phplc.control.relay import Relay, RelayState
 from phplc.tools.autotune import AutotuneError, AutotuneSettings, run_autotune
 from phplc.tools.relay_analysis import RelayNotSettled, analyze_relay, toml_snippet, tunings
-from plant_emulator.faults import SensorFault
-from plant_emulator.server import ThreadedEmulator
+from plant_emulator.devices.server import ThreadedEmulator
+from plant_emulator.plants.faults import SensorFault
 
 from .conftest import EMULATOR_TOML, ROOT, EmulatorFactory, controller_config
 

@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 from phplc.config import ConfigError, load_config, parse_config
 from phplc.control.backlash import BacklashCompensator
 from phplc.control.strategy import ProcessInputs, Strategy
-from plant_emulator.params import ValveParams
-from plant_emulator.plant import Valve
+from plant_emulator.plants.params import ValveParams
+from plant_emulator.plants.plant import Valve
 
 from .conftest import EMULATOR_TOML, PILOT_IDEAL_TOML
 

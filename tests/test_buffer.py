@@ -10,9 +10,9 @@ import pytest
 from phplc.config import ConfigError, load_config, parse_config
 from phplc.control.buffer import BufferEstimationParams, BufferEstimator, SettledPoint
 from phplc.control.strategy import ProcessInputs, Strategy
-from plant_emulator.config import load_config as load_plant
-from plant_emulator.config import resolve_plant
-from plant_emulator.params import PlantParams
+from plant_emulator.devices.config import load_config as load_plant
+from plant_emulator.devices.config import resolve_plant
+from plant_emulator.plants.params import PlantParams
 
 from .conftest import EMULATOR_TOML
 

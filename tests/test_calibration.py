@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from phplc.control.pid import ziegler_nichols
-from plant_emulator.calibration import (
+from plant_emulator.plants.calibration import (
     PAPER_PU_S,
     PAPER_ULTIMATE_GAIN,
     calibrate_line,
@@ -13,7 +13,7 @@ from plant_emulator.calibration import (
     relay_test,
     with_line_dynamics,
 )
-from plant_emulator.params import PlantParams
+from plant_emulator.plants.params import PlantParams
 
 
 @pytest.mark.parametrize(("line", "seed"), [("acid", 0), ("base", 1)])

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import brentq
 
-from plant_emulator.chemistry import (
+from plant_emulator.chemistry.chemistry import (
     K1_DEFAULT,
     K2_DEFAULT,
     KW_DEFAULT,

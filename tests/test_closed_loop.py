@@ -17,9 +17,9 @@ import pytest
 from phplc.engine.clock import ConfigMismatch
 from phplc.log.reader import is_finished, iter_messages
 from phplc.ops.service import Service
-from plant_emulator.config import load_config, resolve_plant
-from plant_emulator.params import PlantParams
-from plant_emulator.process import EmulatorProcess
+from plant_emulator.devices.config import load_config, resolve_plant
+from plant_emulator.plants.params import PlantParams
+from plant_emulator.tools.process import EmulatorProcess
 
 from .conftest import PILOT_IDEAL_TOML, ROOT, EmulatorFactory, controller_config
 
@@ -293,7 +293,7 @@ def test_cli_sigterm_writes_safe_outputs_and_finishes_the_log(tmp_path: Path) ->
         assert len(scans) > 10
         from pymodbus.client import ModbusTcpClient
 
-        from plant_emulator.registers import RegisterMap
+        from plant_emulator.devices.registers import RegisterMap
 
         client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
         assert client.connect()

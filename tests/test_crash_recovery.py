@@ -21,7 +21,7 @@ import pytest
 from pymodbus.client import ModbusTcpClient
 
 from phplc.log.reader import is_finished, iter_messages
-from plant_emulator.registers import RegisterMap, Table
+from plant_emulator.devices.registers import RegisterMap, Table
 
 from .conftest import ROOT
 from .test_closed_loop import write_config

@@ -150,10 +150,10 @@ if sys.argv[1] == "mdwe":
         pass
 sys.path.insert(0, sys.argv[2])
 from tests.conftest import controller_config
-from plant_emulator.params import PlantParams
-from plant_emulator.plant import Plant
-from plant_emulator.registers import RegisterMap
-from plant_emulator.server import EmulatorDevice, EmulatorServer, ThreadedEmulator
+from plant_emulator.plants.params import PlantParams
+from plant_emulator.plants.plant import Plant
+from plant_emulator.devices.registers import RegisterMap
+from plant_emulator.devices.server import EmulatorDevice, EmulatorServer, ThreadedEmulator
 from phplc.ops.service import Service
 from pymodbus.client import ModbusTcpClient
 import urllib.request

@@ -26,9 +26,9 @@ from phplc.config import Config, load_config
 from phplc.engine.scan import ScanEngine
 from phplc.log.reader import is_finished, iter_messages
 from phplc.ops.service import RunSummary, Service
-from plant_emulator.faults import SensorFault
-from plant_emulator.process import EmulatorProcess as Launcher
-from plant_emulator.registers import RegisterMap
+from plant_emulator.devices.registers import RegisterMap
+from plant_emulator.plants.faults import SensorFault
+from plant_emulator.tools.process import EmulatorProcess as Launcher
 
 from .conftest import EMULATOR_TOML, EmulatorFactory, controller_config
 from .faultproxy import FaultProxy

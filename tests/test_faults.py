@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plant_emulator.faults import (
+from plant_emulator.plants.faults import (
     FAULT_BITS,
     SENSORS,
     SPIKE_RATE_PER_S,
@@ -20,8 +20,8 @@ from plant_emulator.faults import (
     fault_bit,
     load_scenario,
 )
-from plant_emulator.params import PlantParams
-from plant_emulator.plant import Plant, PlantSnapshot
+from plant_emulator.plants.params import PlantParams
+from plant_emulator.plants.plant import Plant, PlantSnapshot
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "config" / "scenarios"

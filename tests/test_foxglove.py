@@ -27,7 +27,7 @@ from mcap.writer import CompressionType, Writer
 from phplc.cli.main import main as cli_main
 from phplc.config import load_config
 from phplc.log.reader import LoggedMessage, iter_messages
-from plant_emulator.process import EmulatorProcess
+from plant_emulator.tools.process import EmulatorProcess
 
 from .conftest import ROOT
 

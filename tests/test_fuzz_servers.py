@@ -18,8 +18,8 @@ from pymodbus.client import ModbusTcpClient
 
 from phplc.ops.operator import OperatorInterface
 from phplc.ops.service import Service
-from plant_emulator.registers import Table
-from plant_emulator.server import ThreadedEmulator
+from plant_emulator.devices.registers import Table
+from plant_emulator.devices.server import ThreadedEmulator
 
 from .conftest import EmulatorFactory, controller_config
 

@@ -11,9 +11,9 @@ from phplc.config import Config, load_config, merge_patch, parse_config
 from phplc.control.inner import CascadeInner, DirectInner, LeadLag, TrimInner, ValveFeedforward
 from phplc.control.pid import Pid
 from phplc.control.strategy import ProcessInputs, Strategy, excess_base, titration_slope
-from plant_emulator.config import load_config as load_plant
-from plant_emulator.config import resolve_plant
-from plant_emulator.params import PlantParams
+from plant_emulator.devices.config import load_config as load_plant
+from plant_emulator.devices.config import resolve_plant
+from plant_emulator.plants.params import PlantParams
 
 from .conftest import EMULATOR_TOML, PILOT_IDEAL_TOML
 

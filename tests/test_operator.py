@@ -31,7 +31,7 @@ from phplc.ops.operator import (
     register_map,
 )
 from phplc.ops.service import Service
-from plant_emulator.server import ThreadedEmulator
+from plant_emulator.devices.server import ThreadedEmulator
 
 from .conftest import ROOT, EmulatorFactory, controller_config
 

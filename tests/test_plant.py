@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 from scipy.integrate import solve_ivp
 
-from plant_emulator import chemistry
-from plant_emulator.instruments import (
+from plant_emulator.chemistry import chemistry
+from plant_emulator.plants.instruments import (
     LIMITING_MOLAR_CONDUCTIVITY,
     TransmitterRange,
     concentration_from_conductivity,
@@ -27,14 +27,14 @@ from plant_emulator.instruments import (
     lag_step_ramp,
     max_invertible_concentration,
 )
-from plant_emulator.params import (
+from plant_emulator.plants.params import (
     OperatingPointParams,
     PlantConfigError,
     PlantParams,
     ValveParams,
     load_plant_params,
 )
-from plant_emulator.plant import (
+from plant_emulator.plants.plant import (
     FeedLine,
     Plant,
     PlantSnapshot,
@@ -186,7 +186,7 @@ def test_initial_state_is_at_the_configured_ph() -> None:
 
 def test_pilot_ideal_is_the_papers_equations_and_pilot_otherwise() -> None:
     """pilot-ideal differs from pilot only in the buffer, the meters' noise model and valve resolution."""
-    from plant_emulator.config import load_config, resolve_plant
+    from plant_emulator.devices.config import load_config, resolve_plant
 
     pilot = load_config(resolve_plant("pilot")).plant.model_dump()
     ideal = load_config(resolve_plant("pilot-ideal")).plant

@@ -33,10 +33,10 @@ from phplc.replay.report import format_verify
 from phplc.replay.summary import summarize
 from phplc.replay.verify import verify
 from phplc.replay.whatif import what_if
-from plant_emulator.params import PlantParams
-from plant_emulator.plant import Plant
-from plant_emulator.registers import RegisterMap
-from plant_emulator.server import EmulatorDevice, EmulatorServer, ThreadedEmulator
+from plant_emulator.devices.registers import RegisterMap
+from plant_emulator.devices.server import EmulatorDevice, EmulatorServer, ThreadedEmulator
+from plant_emulator.plants.params import PlantParams
+from plant_emulator.plants.plant import Plant
 
 from .conftest import ROOT, controller_config
 

@@ -22,8 +22,8 @@ from phplc.control.safety import Mode, OperatorRequest
 from phplc.engine.controller import IMPLAUSIBLE, Controller, ControllerInputs
 from phplc.log.recorder import encode_json
 from phplc.log.scanrecord import output_fields
-from plant_emulator.faults import SensorFault
-from plant_emulator.params import PlantParams
+from plant_emulator.plants.faults import SensorFault
+from plant_emulator.plants.params import PlantParams
 
 from .conftest import EmulatorFactory, controller_config
 from .faultproxy import FaultProxy

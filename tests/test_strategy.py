@@ -28,16 +28,16 @@ from phplc.control.strategy import (
 )
 from phplc.control.titration import excess_base, titration_slope
 from phplc.engine.controller import Controller, ControllerInputs, ControllerOutputs
-from plant_emulator import chemistry
-from plant_emulator.instruments import (
+from plant_emulator.chemistry import chemistry
+from plant_emulator.plants.instruments import (
     LIMITING_MOLAR_CONDUCTIVITY,
     Electrolyte,
     concentration_from_conductivity,
     conductivity_mscm,
     default_kohlrausch_k,
 )
-from plant_emulator.params import AcidConductivityMeterParams, BaseConductivityMeterParams, PlantParams
-from plant_emulator.plant import Plant
+from plant_emulator.plants.params import AcidConductivityMeterParams, BaseConductivityMeterParams, PlantParams
+from plant_emulator.plants.plant import Plant
 
 from .conftest import PILOT_IDEAL_TOML
 

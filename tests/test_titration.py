@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 from pymodbus.client import ModbusTcpClient
 
-from plant_emulator import titrate
-from plant_emulator.config import load_config, resolve_plant
-from plant_emulator.params import PILOT_CO2_PER_NAOH, PlantParams
-from plant_emulator.process import EmulatorProcess
-from plant_emulator.registers import RegisterMap, Table
-from plant_emulator.titration import fig5_criterion, region_times, share_at_ph
+from plant_emulator.chemistry.titration import fig5_criterion, region_times, share_at_ph
+from plant_emulator.devices.config import load_config, resolve_plant
+from plant_emulator.devices.registers import RegisterMap, Table
+from plant_emulator.plants.params import PILOT_CO2_PER_NAOH, PlantParams
+from plant_emulator.tools import titrate
+from plant_emulator.tools.process import EmulatorProcess
 
 from .conftest import ROOT
 from .test_acidbase import reference_ph

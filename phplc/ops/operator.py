@@ -30,7 +30,7 @@ from pymodbus.constants import ExcCodes
 from pymodbus.pdu import ModbusPDU
 from pymodbus.simulator import SimDevice
 
-from plant_emulator.tcpserver import (
+from plant_emulator.devices.tcpserver import (
     PipelinedTcpServer,
     Refusals,
     Request,

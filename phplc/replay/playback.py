@@ -15,7 +15,7 @@ from typing import Any
 from pymodbus.constants import ExcCodes
 from pymodbus.simulator import SimDevice
 
-from plant_emulator.tcpserver import PipelinedTcpServer, Request, ServerThread, register_device
+from plant_emulator.devices.tcpserver import PipelinedTcpServer, Request, ServerThread, register_device
 
 from ..config import Tag
 from .log import Log, ReplayError

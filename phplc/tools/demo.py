@@ -18,8 +18,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from plant_emulator.process import EmulatorProcess
 from plant_emulator.resources import config_path
+from plant_emulator.tools.process import EmulatorProcess
 
 from ..log.reader import iter_messages
 from ..log.topics import SCAN_TOPIC

@@ -26,12 +26,12 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from plant_emulator.config import load_config as load_plant_config
-from plant_emulator.config import resolve_plant
-from plant_emulator.faults import Scenario as EventScenario
-from plant_emulator.hosting import make_plant
-from plant_emulator.process import EmulatorProcess
+from plant_emulator.devices.config import load_config as load_plant_config
+from plant_emulator.devices.config import resolve_plant
+from plant_emulator.devices.hosting import make_plant
+from plant_emulator.plants.faults import Scenario as EventScenario
 from plant_emulator.resources import config_path
+from plant_emulator.tools.process import EmulatorProcess
 
 from ..config import Config, ConfigError, load_config, merge_patch, parse_config
 from ..log.reader import iter_messages

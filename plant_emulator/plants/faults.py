@@ -39,7 +39,7 @@ from typing import Annotated, Any, Final, Literal, Self, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError, read_toml
+from ..errors import ConfigError, read_toml
 from .instruments import TransmitterRange
 from .params import MAX_FEED_CONCENTRATION_MOL_L, format_validation_error
 

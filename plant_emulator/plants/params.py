@@ -16,10 +16,10 @@ from typing import Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from . import acidbase, chemistry, reagents
-from .errors import ConfigError, read_toml
+from ..chemistry import acidbase, chemistry, reagents
+from ..chemistry.titration import TitrationStreams, share_at_ph
+from ..errors import ConfigError, read_toml
 from .instruments import LIMITING_MOLAR_CONDUCTIVITY
-from .titration import TitrationStreams, share_at_ph
 
 __all__ = [
     "EMULATOR_SECTIONS",

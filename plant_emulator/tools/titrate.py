@@ -16,10 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from .henson_seborg import HensonSeborgParams
-from .params import PlantParams
-from .plant import Plant
-from .titration import (
+from ..chemistry.titration import (
     FIG5_REGIONS,
     TitrationStreams,
     band_width,
@@ -29,6 +26,9 @@ from .titration import (
     share_at_ph,
     share_curve,
 )
+from ..plants.henson_seborg import HensonSeborgParams
+from ..plants.params import PlantParams
+from ..plants.plant import Plant
 
 __all__ = [
     "FIG5_BASE_VALVE_PCT",

@@ -21,9 +21,9 @@ from pymodbus.constants import ExcCodes
 from pymodbus.pdu import ModbusPDU
 from pymodbus.simulator import SimDevice
 
-from .faults import Scenario, SensorFault
+from ..plants.faults import Scenario, SensorFault
+from ..plants.plant import Plant, PlantSnapshot
 from .hosting import HostedPlant
-from .plant import Plant, PlantSnapshot
 from .registers import (
     FAULTABLE_SENSORS,
     STATUS_ACID_PUMP,

@@ -10,11 +10,11 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Protocol
 
+from ..plants.faults import Scenario
+from ..plants.henson_seborg import HS_MAP, HensonSeborgParams, HensonSeborgPlant
+from ..plants.params import PlantParams
+from ..plants.plant import Plant
 from .config import EmulatorConfig
-from .faults import Scenario
-from .henson_seborg import HS_MAP, HensonSeborgParams, HensonSeborgPlant
-from .params import PlantParams
-from .plant import Plant
 from .registers import DEFAULT_MAP, RegisterMap
 
 __all__ = ["HostedPlant", "make_plant", "register_map"]

@@ -29,9 +29,9 @@ from typing import Final, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .acidbase import AcidBase, WeakAcid
+from ..chemistry.acidbase import AcidBase, WeakAcid
+from ..devices.registers import DType, RegisterSpec, holding_register, input_register
 from .faults import FlowEvent, Scenario
-from .registers import DType, RegisterSpec, holding_register, input_register
 
 __all__ = [
     "HS_MAP",

@@ -13,13 +13,13 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .errors import ConfigError as ConfigError
-from .errors import read_toml
-from .faults import Scenario, load_scenario
-from .henson_seborg import HensonSeborgParams
-from .params import PlantParams
+from ..errors import ConfigError as ConfigError
+from ..errors import read_toml
+from ..plants.faults import Scenario, load_scenario
+from ..plants.henson_seborg import HensonSeborgParams
+from ..plants.params import PlantParams
+from ..resources import config_dir
 from .registers import ModbusMapSettings
-from .resources import config_dir
 
 CONFIG_DIR = config_dir()
 PLANTS_DIR = CONFIG_DIR / "plants"

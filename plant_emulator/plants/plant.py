@@ -32,7 +32,7 @@ from typing import Final, Literal
 
 import numpy as np
 
-from .acidbase import AcidBase
+from ..chemistry.acidbase import AcidBase
 from .faults import (
     LINES,
     SENSORS,
