@@ -13,7 +13,7 @@ from phplc.config import ConfigError, load_config, parse_config
 from phplc.control.backlash import BacklashCompensator
 from phplc.control.strategy import ProcessInputs, Strategy
 from plant_emulator.plants.params import ValveParams
-from plant_emulator.plants.plant import Valve
+from plant_emulator.plants.valves import Valve
 
 from .conftest import EMULATOR_TOML, PILOT_IDEAL_TOML
 

@@ -362,7 +362,7 @@ def test_a_plant_started_at_its_operating_point_publishes_consistent_registers_a
     """Over Modbus TCP: the command registers are the plant's own, the stems and flows read the operating point,
     and writing the position readbacks back as commands for 30 s changes neither the stems nor the true pH."""
     from plant_emulator.plants.params import PlantParams
-    from plant_emulator.plants.plant import settled_command
+    from plant_emulator.plants.valves import settled_command
 
     params = PlantParams.model_validate(
         PlantParams.default().model_dump() | {"operating_point": {"ph": 7.0, "total_flow_lpm": 0.75}}

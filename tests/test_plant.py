@@ -18,6 +18,8 @@ from pydantic import BaseModel
 from scipy.integrate import solve_ivp
 
 from plant_emulator.chemistry import chemistry
+from plant_emulator.plants.characteristic import inverse_valve_characteristic, valve_characteristic
+from plant_emulator.plants.feedline import FeedLine
 from plant_emulator.plants.instruments import (
     LIMITING_MOLAR_CONDUCTIVITY,
     TransmitterRange,
@@ -34,17 +36,8 @@ from plant_emulator.plants.params import (
     ValveParams,
     load_plant_params,
 )
-from plant_emulator.plants.plant import (
-    FeedLine,
-    Plant,
-    PlantSnapshot,
-    Valve,
-    inverse_valve_characteristic,
-    mix_step,
-    settled_command,
-    steady_state_command,
-    valve_characteristic,
-)
+from plant_emulator.plants.plant import Plant, PlantSnapshot, mix_step
+from plant_emulator.plants.valves import Valve, settled_command, steady_state_command
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANT_TOML = ROOT / "config" / "plants" / "pilot.toml"

@@ -13,7 +13,7 @@ from phplc.control.backlash import BacklashCompensator
 from phplc.control.positioner import StemServo, make_servo
 from phplc.control.strategy import ProcessInputs, Strategy
 from plant_emulator.plants.params import ValveParams
-from plant_emulator.plants.plant import Valve
+from plant_emulator.plants.valves import Valve
 
 from .conftest import PILOT_IDEAL_TOML
 

@@ -18,9 +18,10 @@ from typing import Literal
 
 import numpy as np
 
+from .feedline import FeedLine
 from .instruments import TransmitterRange
 from .params import LineParams, PlantParams
-from .plant import FeedLine, steady_state_command
+from .valves import steady_state_command
 
 __all__ = [
     "PAPER_PU_S",

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from ..chemistry import acidbase, chemistry, reagents
 from ..chemistry.titration import TitrationStreams, share_at_ph
 from ..errors import ConfigError, read_toml
+from .characteristic import inverse_valve_characteristic
 from .instruments import LIMITING_MOLAR_CONDUCTIVITY
 
 __all__ = [
@@ -384,8 +385,6 @@ class PlantParams(_Params):
         op = self.operating_point
         if op is None:
             return self
-        from .plant import inverse_valve_characteristic  # the valve model lives with the plant (no cycle at import)
-
         streams = TitrationStreams(self.acidbase(), self.feed_state("acid"), self.feed_state("base"))
         try:
             share = share_at_ph(streams, op.ph)

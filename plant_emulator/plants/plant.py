@@ -12,21 +12,21 @@ Each feed line (acid: P200, CV200, FT200; base: P210, CV210, FT210) is, in signa
 %) → backlash (dead band) → stick-slip (resolution) → actuator first-order lag, slower opening than closing, with
 a stroke-rate limit → stem position (the position feedback) → inherent characteristic → flow = pump capacity ×
 characteristic × pump running → dead time → flow transmitter (first-order lag + noise, damped or white) →
-measured flow. The delivered flow
-after the dead time is what enters the tank. All lags are updated exactly for inputs held over a sub-step.
+measured flow (``feedline.FeedLine``, its valve ``valves.Valve``). The delivered flow after the dead time is
+what enters the tank. All lags are updated exactly for inputs held over a sub-step.
 
 Randomness: one ``numpy.random.Generator(PCG64(seed))`` per plant, drawn once per ``step`` in a fixed block
 (see ``Plant.step``), so one seed and one command sequence reproduce a run bit for bit.
 
-Over 500 lines on purpose: one model, the pilot plant (tank, two feed lines, instruments, faults applied), whose
-parts share the integration step; each part's physics is in its own section, the chemistry in its own module.
+One model, the pilot plant (tank, two feed lines, instruments, faults applied), whose parts share the
+integration step: here the tank and the plant that steps them; the feed lines, the valves and the valve
+characteristic are modules of their own (``feedline``, ``valves``, ``characteristic``), the chemistry its own package.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
-from collections import deque
 from dataclasses import dataclass
 from typing import Final, Literal
 
@@ -55,25 +55,20 @@ from .faults import (
     check_feed_concentration,
     check_sensor,
 )
+from .feedline import FeedLine
 from .instruments import (
     LIMITING_MOLAR_CONDUCTIVITY,
     TransmitterRange,
     lag_step_ramp,
 )
-from .params import LineParams, PlantParams, ValveParams, initial_tank_state
+from .params import PlantParams, initial_tank_state
 
 __all__ = [
-    "FeedLine",
     "Line",
     "Plant",
     "PlantSnapshot",
-    "Valve",
-    "inverse_valve_characteristic",
     "mix_state",
     "mix_step",
-    "settled_command",
-    "steady_state_command",
-    "valve_characteristic",
 ]
 
 Line = Literal["acid", "base"]
@@ -125,289 +120,6 @@ def _finite_rate(percent_per_hour: float) -> float:
     if not math.isfinite(r):
         raise ValueError(f"drift rate must be finite, got {percent_per_hour!r}")
     return r
-
-
-def valve_characteristic(position_pct: float, kind: str, rangeability: float) -> float:
-    """Flow fraction (0–1) of full capacity at stem ``position_pct`` (0–100).
-
-    ``linear``: f = x. ``equal_percentage``: f = (R^(x−1) − 1/R)/(1 − 1/R), the ideal R^(x−1) shifted and
-    rescaled so the valve shuts at 0 % (a real valve seats) and passes full flow at 100 %; equal steps of
-    travel still change the flow by nearly equal percentages above a few % open.
-    """
-    x = position_pct * 0.01
-    if kind == "linear":
-        return x
-    inv_r = 1.0 / rangeability
-    return (math.pow(rangeability, x - 1.0) - inv_r) / (1.0 - inv_r)
-
-
-def inverse_valve_characteristic(fraction: float, kind: str, rangeability: float) -> float:
-    """Stem position (%) giving flow ``fraction`` (0–1) of capacity; inverse of `valve_characteristic`."""
-    f = min(max(fraction, 0.0), 1.0)
-    if kind == "linear":
-        return 100.0 * f
-    inv_r = 1.0 / rangeability
-    return 100.0 * (1.0 + math.log(f * (1.0 - inv_r) + inv_r) / math.log(rangeability))
-
-
-class Valve:
-    """Control valve CV200/CV210: backlash, stick-slip, then an actuator lag with separate opening/closing lags.
-
-    The backlash is a play operator of width ``deadband_pct`` on the command stretched to [−b/2, 100 + b/2],
-    so that despite the play 0 % still closes the valve and 100 % opens it fully. Stick-slip of
-    ``resolution_pct`` sits after the play (friction holds the drive, not the linkage): the target moves only
-    once the play's output has moved more than the resolution since the target last moved, then jumps to it,
-    so a reversal needs b + r; an end of travel is always reached (a positioner's shut-off and full-open
-    cut-offs). The actuator follows the target with an exact first-order lag (τ_open up, τ_close down), each
-    sub-step's move capped at the stroke-rate limit (a cap on the exact lag move: exact where it does not bind).
-    """
-
-    __slots__ = (
-        "_cap",
-        "_dec_close",
-        "_dec_open",
-        "_h",
-        "_half_b",
-        "_held",
-        "_play",
-        "_rate",
-        "_resolution",
-        "_scale",
-        "_tau_close",
-        "_tau_open",
-        "command_pct",
-        "position_pct",
-        "stuck",
-    )
-
-    def __init__(self, params: ValveParams, *, command_pct: float = 0.0, position_pct: float | None = None) -> None:
-        """Settled at rest, the play centred on the command; ``position_pct`` instead puts the stem exactly there
-        (inside the travel), the command being the one whose centred play holds it, ``settled_command``."""
-        self._half_b = 0.5 * params.deadband_pct
-        self._scale = (100.0 + params.deadband_pct) / 100.0
-        self._resolution = params.resolution_pct
-        self._tau_open = params.tau_open_s
-        self._tau_close = params.tau_close_s
-        self._rate = params.stroke_rate_limit_pct_s
-        self._h = -1.0
-        self._dec_open = self._dec_close = 1.0
-        self._cap = math.inf
-        if position_pct is not None and 0.0 < position_pct < 100.0:
-            self.command_pct = settled_command(params, position_pct)
-            self._play = position_pct
-        else:
-            if position_pct is not None:
-                command_pct = 0.0 if position_pct <= 0.0 else 100.0
-            self.command_pct = command_pct
-            self._play = command_pct * self._scale - self._half_b
-        self._held = self._play
-        self.position_pct = self.target_pct
-        self.stuck = False
-
-    @property
-    def target_pct(self) -> float:
-        """Where the actuator is driving the stem (the backlash and stick-slip output), %."""
-        p = self._held
-        return 0.0 if p < 0.0 else 100.0 if p > 100.0 else p
-
-    def set_command(self, command_pct: float) -> None:
-        self.command_pct = command_pct
-        u = command_pct * self._scale
-        hb = self._half_b
-        # Play: the output moves only when the (stretched) command pushes it from one side of the gap.
-        if self._play < u - 2.0 * hb:
-            self._play = u - 2.0 * hb
-        elif self._play > u:
-            self._play = u
-        # (u − 2·hb … u) is the band [u_ext − b/2, u_ext + b/2] with u_ext = u − b/2.
-        p = self._play
-        if abs(p - self._held) > self._resolution or command_pct <= 0.0 or command_pct >= 100.0:
-            self._held = p
-
-    def _prepare(self, h: float) -> None:
-        self._h = h
-        self._dec_open = math.exp(-h / self._tau_open)
-        self._dec_close = math.exp(-h / self._tau_close)
-        self._cap = math.inf if self._rate is None else self._rate * h
-
-    def advance(self, h: float) -> float:
-        """Move the stem over one sub-step of ``h`` s; returns the new position (%)."""
-        if self.stuck:
-            return self.position_pct
-        if h != self._h:
-            self._prepare(h)
-        y = self.position_pct
-        target = self.target_pct
-        if target > y:
-            y_new = target + (y - target) * self._dec_open
-            if y_new - y > self._cap:
-                y_new = y + self._cap
-        elif target < y:
-            y_new = target + (y - target) * self._dec_close
-            if y - y_new > self._cap:
-                y_new = y - self._cap
-        else:
-            return y
-        self.position_pct = y_new
-        return y_new
-
-
-def settled_command(valve: ValveParams, position_pct: float) -> float:
-    """The command (%) whose play, centred, holds the stem at ``position_pct``: (p + b/2)·100/(100 + b).
-
-    Commands from p·100/(100 + b) to (p + b)·100/(100 + b) leave such a stem where it is, so a controller
-    restarting from the position readback (or, below 48.75 % travel at b = 2.5 %, readback + b/2) does not move it.
-    """
-    return (position_pct + 0.5 * valve.deadband_pct) * 100.0 / (100.0 + valve.deadband_pct)
-
-
-def steady_state_command(params: LineParams, flow_fraction: float) -> float:
-    """The valve command (%) whose settled flow is ``flow_fraction`` of pump capacity, play centred."""
-    v = params.valve
-    return settled_command(v, inverse_valve_characteristic(flow_fraction, v.characteristic, v.rangeability))
-
-
-class FeedLine:
-    """One feed line: pump, valve, dead time and flow transmitter (no noise here: callers pass the draw).
-
-    ``initial_valve_pct`` puts the stem exactly there (settled, play centred); without it the line settles at
-    ``initial_command_pct``. Drifts (pump wear, supply head) are linear in % of nominal per second until changed.
-    """
-
-    __slots__ = (
-        "_buf",
-        "_delay",
-        "_ft_dec",
-        "_ft_h",
-        "_ft_tau",
-        "_head_pct",
-        "_head_rate",
-        "_kind",
-        "_max_flow",
-        "_noise_a",
-        "_noise_b",
-        "_noise_damped",
-        "_noise_h",
-        "_noise_n",
-        "_pump_pct",
-        "_pump_rate",
-        "_rangeability",
-        "_t",
-        "capacity_lpm",
-        "delivered_lpm",
-        "ft_lagged_lpm",
-        "ft_noise_sd",
-        "ft_range",
-        "pump_tripped",
-        "valve",
-    )
-
-    def __init__(
-        self, params: LineParams, *, initial_command_pct: float = 0.0, initial_valve_pct: float | None = None
-    ) -> None:
-        self.valve = Valve(params.valve, command_pct=initial_command_pct, position_pct=initial_valve_pct)
-        self._kind = params.valve.characteristic
-        self._rangeability = params.valve.rangeability
-        self._max_flow = params.pump.max_flow_lpm
-        self.capacity_lpm = self._max_flow
-        self._pump_pct = self._head_pct = 100.0
-        self._pump_rate = self._head_rate = 0.0
-        self._delay = params.transport_delay_s
-        ft = params.flow_transmitter
-        self._ft_tau = ft.tau_s
-        self._ft_h = -1.0
-        self._ft_dec = 1.0
-        self.ft_noise_sd = ft.noise_sd_lpm
-        self._noise_damped = ft.noise_model == "damped"
-        self._noise_n = 0.0
-        self._noise_h = -1.0
-        self._noise_a = self._noise_b = 0.0
-        self.ft_range = TransmitterRange(ft.range_low_lpm, ft.range_high_lpm)
-        self.pump_tripped = False
-        self._t = 0.0
-        q0 = self.source_flow_lpm
-        self.delivered_lpm = q0
-        self.ft_lagged_lpm = q0
-        # Dead-time history as (end time, flow) pieces, each flow held over the piece; the first stands for
-        # the whole settled past.
-        self._buf: deque[tuple[float, float]] = deque([(0.0, q0)])
-
-    @property
-    def source_flow_lpm(self) -> float:
-        """Flow the pump and valve pass right now (before the dead time), L/min."""
-        if self.pump_tripped:
-            return 0.0
-        return self.capacity_lpm * valve_characteristic(self.valve.position_pct, self._kind, self._rangeability)
-
-    def set_drift(self, *, pump_pct_per_s: float | None = None, head_pct_per_s: float | None = None) -> None:
-        """Start, change or stop (0) a drift; what has drifted so far stays."""
-        if pump_pct_per_s is not None:
-            self._pump_rate = pump_pct_per_s
-        if head_pct_per_s is not None:
-            self._head_rate = head_pct_per_s
-
-    def reset_drift(self) -> None:
-        """No drift, pump and supply head back to nominal."""
-        self._pump_rate = self._head_rate = 0.0
-        self._pump_pct = self._head_pct = 100.0
-        self.capacity_lpm = self._max_flow
-
-    def _drift(self, h: float) -> None:
-        # Pump wear scales the delivered flow; at a fixed opening the flow goes as √(head) (Bernoulli).
-        self._pump_pct = max(0.0, self._pump_pct + self._pump_rate * h)
-        self._head_pct = max(0.0, self._head_pct + self._head_rate * h)
-        self.capacity_lpm = self._max_flow * self._pump_pct * 0.01 * math.sqrt(self._head_pct * 0.01)
-
-    def advance(self, h: float) -> float:
-        """Advance ``h`` s: drifts, stem, flow, dead time, transmitter lag.
-
-        Returns the flow delivered to the tank over this sub-step (L/min), held constant over it.
-        """
-        if self._pump_rate != 0.0 or self._head_rate != 0.0:
-            self._drift(h)
-        self.valve.advance(h)
-        q = self.source_flow_lpm
-        t_end = self._t + h
-        if self._delay > 0.0:
-            buf = self._buf
-            buf.append((t_end, q))
-            tq = self._t + 0.5 * h - self._delay
-            while len(buf) > 1 and buf[0][0] <= tq:
-                buf.popleft()
-            q = buf[0][1]
-        self._t = t_end
-        self.delivered_lpm = q
-        if h != self._ft_h:
-            self._ft_h = h
-            self._ft_dec = math.exp(-h / self._ft_tau)
-        self.ft_lagged_lpm = q + (self.ft_lagged_lpm - q) * self._ft_dec
-        return q
-
-    def step(self, dt: float, max_substep_s: float) -> float:
-        """Advance ``dt`` s in equal sub-steps ≤ ``max_substep_s`` (standalone use, e.g. loop tests)."""
-        n = max(1, math.ceil(dt / max_substep_s - 1e-9))
-        h = dt / n
-        for _ in range(n):
-            self.advance(h)
-        return self.delivered_lpm
-
-    def healthy_reading(self, z: float, dt: float) -> float:
-        """The transmitter's reading ``dt`` s after the last one, for a standard-normal draw ``z``; before faults
-        and saturation.
-
-        White: lag + σ·z. Damped: the noise has passed the transmitter's own damping, an Ornstein–Uhlenbeck
-        process of stationary sd σ and correlation time τ_FT, updated exactly, n ← a·n + σ·√(1 − a²)·z with
-        a = exp(−dt/τ_FT), so any step length gives the same statistics. It starts at 0 (the settled,
-        noise-free reading) and reaches its stationary sd within a few τ_FT.
-        """
-        if not self._noise_damped:
-            return self.ft_lagged_lpm + self.ft_noise_sd * z
-        if dt != self._noise_h:
-            self._noise_h = dt
-            self._noise_a = math.exp(-dt / self._ft_tau)
-            self._noise_b = self.ft_noise_sd * math.sqrt(1.0 - self._noise_a * self._noise_a)
-        self._noise_n = self._noise_a * self._noise_n + self._noise_b * z
-        return self.ft_lagged_lpm + self._noise_n
 
 
 @dataclass(frozen=True, slots=True)
