@@ -19,10 +19,10 @@ from scipy.optimize import brentq
 
 from plant_emulator.devices.config import load_config, resolve_plant
 from plant_emulator.devices.hosting import make_plant, register_map
-from plant_emulator.devices.registers import RegisterMap, RegisterSpec, Table
+from plant_emulator.devices.registers import HS_MAP, RegisterMap, RegisterSpec, Table
 from plant_emulator.devices.server import EmulatorDevice, EmulatorServer, ThreadedEmulator
 from plant_emulator.plants.faults import Scenario, load_scenario
-from plant_emulator.plants.henson_seborg import HS_MAP, HensonSeborgParams, HensonSeborgPlant, steady_state
+from plant_emulator.plants.henson_seborg import HensonSeborgParams, HensonSeborgPlant, steady_state
 from plant_emulator.plants.params import PlantParams
 from plant_emulator.plants.plant import Plant
 from plant_emulator.tools.process import EmulatorProcess

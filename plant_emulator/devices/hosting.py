@@ -11,11 +11,11 @@ from collections.abc import Mapping
 from typing import Protocol
 
 from ..plants.faults import Scenario
-from ..plants.henson_seborg import HS_MAP, HensonSeborgParams, HensonSeborgPlant
+from ..plants.henson_seborg import HensonSeborgParams, HensonSeborgPlant
 from ..plants.params import PlantParams
 from ..plants.plant import Plant
 from .config import EmulatorConfig
-from .registers import DEFAULT_MAP, RegisterMap
+from .registers import DEFAULT_MAP, HS_MAP, RegisterMap
 
 __all__ = ["HostedPlant", "make_plant", "register_map"]
 

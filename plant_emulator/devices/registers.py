@@ -14,7 +14,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from enum import StrEnum
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 from pymodbus.client.mixin import ModbusClientMixin
@@ -246,6 +246,33 @@ DEFAULT_MAP: tuple[RegisterSpec, ...] = (
         60000,
     ),
 )
+
+
+# -- the henson-seborg plant's map (plants/henson_seborg.py) ---------------------------------------------------
+_F32, _U16, _U32 = DType.FLOAT32, DType.UINT16, DType.UINT32
+
+HS_MAP: Final[tuple[RegisterSpec, ...]] = (
+    _inp("ph", 0, _F32, "pH", "effluent pH meter (electrode lag + noise)"),
+    _inp("acid_flow", 2, _F32, "ml/s", "HNO3 stream flow q1 (transmitter)"),
+    _inp("base_flow", 4, _F32, "ml/s", "NaOH stream flow q3 (transmitter)"),
+    _inp("buffer_flow", 6, _F32, "ml/s", "NaHCO3 stream flow q2 (transmitter)"),
+    _inp("level", 8, _F32, "cm", "tank level h (transmitter)"),
+    _inp("plant_time", 14, _U32, "s", "emulator plant time", scale=0.001),
+    _inp("step_count", 16, _U32, "1", "lockstep steps taken since start"),
+    _inp("status", 18, _U16, "bits", "bit0 lockstep, bit4 scenario"),
+    _inp("true_ph", 20, _F32, "pH", "diagnostic: noise-free effluent pH (not an instrument)"),
+    _inp("true_level", 22, _F32, "cm", "diagnostic: noise-free level h (not an instrument)"),
+    _hold("base_flow_cmd", 2, _F32, "ml/s", "manipulated input: NaOH flow q3, delivered as written", 0.0, 100.0),
+    _hold("step", 4, _U16, "1", "lockstep counter: writing n+k advances the plant k steps of step_dt", 0, 65535),
+    _hold("step_dt", 5, _U16, "ms", "lockstep step length", 1, 60000),
+    _hold("acid_flow_cmd", 10, _F32, "ml/s", "disturbance: HNO3 flow q1 (reads back the flow in effect)", 0.0, 100.0),
+    _hold(
+        "buffer_flow_cmd", 12, _F32, "ml/s", "disturbance: NaHCO3 flow q2 (reads back the flow in effect)", 0.0, 100.0
+    ),
+    _hold("scenario_select", 44, _U16, "index", "test control: 0 none, k starts the k-th configured scenario", 0, 64),
+)
+"""The henson-seborg register map: the pilot's names, addresses and lockstep registers where the meaning is the
+same (``ph``, ``acid_flow``, ``base_flow``, ``plant_time``, ``step``, ``step_dt`` …), flows in ml/s."""
 
 
 class TagEncoding(BaseModel):
