@@ -17,8 +17,10 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 from scipy.integrate import solve_ivp
 
-from plant_emulator import chemistry
-from plant_emulator.instruments import (
+from plant_emulator.chemistry import chemistry
+from plant_emulator.plants.characteristic import inverse_valve_characteristic, valve_characteristic
+from plant_emulator.plants.feedline import FeedLine
+from plant_emulator.plants.instruments import (
     LIMITING_MOLAR_CONDUCTIVITY,
     TransmitterRange,
     concentration_from_conductivity,
@@ -27,24 +29,15 @@ from plant_emulator.instruments import (
     lag_step_ramp,
     max_invertible_concentration,
 )
-from plant_emulator.params import (
+from plant_emulator.plants.params import (
     OperatingPointParams,
     PlantConfigError,
     PlantParams,
     ValveParams,
     load_plant_params,
 )
-from plant_emulator.plant import (
-    FeedLine,
-    Plant,
-    PlantSnapshot,
-    Valve,
-    inverse_valve_characteristic,
-    mix_step,
-    settled_command,
-    steady_state_command,
-    valve_characteristic,
-)
+from plant_emulator.plants.plant import Plant, PlantSnapshot, mix_step
+from plant_emulator.plants.valves import Valve, settled_command, steady_state_command
 
 ROOT = Path(__file__).resolve().parent.parent
 PLANT_TOML = ROOT / "config" / "plants" / "pilot.toml"
@@ -186,7 +179,7 @@ def test_initial_state_is_at_the_configured_ph() -> None:
 
 def test_pilot_ideal_is_the_papers_equations_and_pilot_otherwise() -> None:
     """pilot-ideal differs from pilot only in the buffer, the meters' noise model and valve resolution."""
-    from plant_emulator.config import load_config, resolve_plant
+    from plant_emulator.devices.config import load_config, resolve_plant
 
     pilot = load_config(resolve_plant("pilot")).plant.model_dump()
     ideal = load_config(resolve_plant("pilot-ideal")).plant
