@@ -50,7 +50,7 @@ test: $(STAMP)
 
 ## The unit tests only (pure blocks, plant model, tags, import graph: no servers, no subprocesses), for the
 ## edit–test loop; `make test` stays the full suite.
-FAST_TESTS := acidbase backlash calibration chemistry faults fuzzy imports inner invariant pid plant safety setpoint strategy tags
+FAST_TESTS := acidbase backlash calibration chemistry emulator_imports faults fuzzy imports inner invariant pid plant safety setpoint strategy tags
 test-fast: $(STAMP)
 	$(BIN)/pytest -q -n 2 $(FAST_TESTS:%=tests/test_%.py)
 

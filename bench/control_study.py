@@ -1,7 +1,7 @@
 """``make control-study``: strategies × inner-loop structures × plants × seeds, the paper's experiment 1, measured.
 
 The production control blocks (phplc.engine.controller.Controller) run against the production plant model
-(plant_emulator.plant.Plant) in lockstep, in one process, from the plant settled at its operating point (pH 7,
+(plant_emulator.plants.plant.Plant) in lockstep, in one process, from the plant settled at its operating point (pH 7,
 0.75 L/min): setpoint 7, a step to 10 at 300 s, back to 7 at 600 s, 900 s in all — the targets of the control
 issue for that experiment, each measured on the measured pH:
 

@@ -167,7 +167,7 @@ class FaultRegisters:
 
 # -- the emulator as a process, killed with SIGKILL and restarted -------------------------------------------------
 class EmulatorProcess:
-    """The shared launcher (``plant_emulator.process``), plus SIGKILL and a restart on the same port."""
+    """The shared launcher (``plant_emulator.tools.process``), plus SIGKILL and a restart on the same port."""
 
     def __init__(self, *args: str) -> None:
         self.args = args

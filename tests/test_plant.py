@@ -1,6 +1,6 @@
 """The plant model: parameters and config file, tank equations, feed lines, instruments, determinism.
 
-Over 500 lines on purpose: the tests of the one plant model, section by section as in plant_emulator/plant.py.
+Over 500 lines on purpose: the tests of the one plant model, section by section as in plant_emulator/plants/plant.py.
 """
 
 from __future__ import annotations

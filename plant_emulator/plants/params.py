@@ -54,7 +54,7 @@ MAX_FEED_CONCENTRATION_MOL_L = 1.0
 monotone (hence invertible) only up to ~1.6 mol/L for H2SO4; 1 M is already ~20× the paper's 0.052 M."""
 
 EMULATOR_SECTIONS = frozenset({"model", "server", "modbus"})
-"""Top-level keys and tables of the emulator config file that are not plant parameters (see ``plant_emulator.config``);
+"""Top-level keys and tables of the emulator config file that are not plant parameters (see ``plant_emulator.devices.config``);
 ``load_plant_params`` skips them so one file can serve both."""
 
 
