@@ -21,9 +21,6 @@ from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from plant_emulator.errors import ConfigError as ConfigError
-from plant_emulator.errors import read_toml
-
 from .control.backlash import ValveCompensationParams, ValvesParams
 from .control.buffer import BufferEstimationParams
 from .control.fuzzy import (
@@ -51,6 +48,8 @@ from .control.strategy import (
     HybridParams,
     StrategyParams,
 )
+from .errors import ConfigError as ConfigError
+from .errors import read_toml
 
 DType = Literal["int16", "uint16", "int32", "uint32", "float32"]
 WordOrder = Literal["big", "little"]

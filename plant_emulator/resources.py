@@ -7,9 +7,12 @@ checkout have no ``_data``, so the lookup falls back to ``config/`` beside the p
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
 from importlib.resources import files
 from pathlib import Path
+
+from phplc.version import package_version
+
+__all__ = ["config_dir", "config_path", "package_version"]
 
 
 def config_dir() -> Path:
@@ -23,13 +26,3 @@ def config_dir() -> Path:
 def config_path(relative: str) -> Path:
     """A shipped config file, e.g. ``config_path("plants/pilot.toml")`` or ``config_path("experiments/step.toml")``."""
     return config_dir() / relative
-
-
-def package_version() -> str:
-    """The installed distribution's version: both commands' ``--version``, the logs' metadata, replay's notes.
-
-    The one look-up of it (both packages ship in one wheel)."""
-    try:
-        return version("phplc")
-    except PackageNotFoundError:  # a source tree on sys.path, never installed
-        return "0+unknown"

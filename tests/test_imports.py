@@ -20,10 +20,10 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "phplc"
 
 #: The layers, lowest first: a module may import from its own layer and the ones below, never above. ``phplc.config``
-#: and the helpers at the top of the package sit between control and the engine.
+#: and the helpers at the top of the package (the config-error type, the version) sit between control and the engine.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("phplc.control",),
-    ("phplc.config", "phplc.progress", "phplc.io", "phplc.log"),
+    ("phplc.config", "phplc.errors", "phplc.version", "phplc.progress", "phplc.io", "phplc.log"),
     ("phplc.engine",),
     ("phplc.ops", "phplc.replay", "phplc.tools"),
     ("phplc.cli", "phplc.demo"),

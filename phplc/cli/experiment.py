@@ -12,10 +12,8 @@ from ..tools.experiment import fmt, fmt_met, publish, run_experiment, scenario_n
 from .common import report_config_error
 
 
-def add_parser(sub: Any) -> None:
-    p: argparse.ArgumentParser = sub.add_parser(
-        "experiment", help="run one of the experiments against the emulator (HIL, lockstep)"
-    )
+def add_parser(sub: Any, help_line: str) -> None:
+    p: argparse.ArgumentParser = sub.add_parser("experiment", help=help_line)
     p.add_argument(
         "name",
         nargs="?",

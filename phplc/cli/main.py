@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from plant_emulator.resources import package_version
-
 from ..config import Config, ConfigError, load_config, parse_config
 from ..control.signals import INPUT_ROLES, OUTPUT_ROLES
+from ..version import package_version
 from .common import report_config_error
 
 #: Exit statuses, shown by ``phplc --help`` and ``phplc run --help``.
@@ -22,6 +22,11 @@ EXIT_STATUS = """exit status:
      that does not answer at start
   3  run --duration: no scan ever reached the I/O (every device read failed); the service form (no
      --duration) keeps retrying instead"""
+
+#: The subcommands that drive an emulator (their modules import plant_emulator), with their ``phplc --help`` line.
+#: ``build_parser`` registers one in full only when it is the command given, so ``run``, ``check-config`` and
+#: ``replay`` never import the emulator: a box wired to a real PLC carries none (tests/test_imports.py).
+EMULATOR_COMMANDS = {"experiment": "run one of the experiments against the emulator (HIL, lockstep)"}
 
 
 def _load(path: str) -> tuple[Config, str]:
@@ -106,7 +111,8 @@ def cmd_registers(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``phplc`` parser; ``command``: the subcommand given, which an emulator-driving one needs in full."""
     parser = argparse.ArgumentParser(
         prog="phplc", description=__doc__, epilog=EXIT_STATUS, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -139,9 +145,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_replay_parser(sub)
 
-    from .experiment import add_parser as add_experiment_parser
+    if command == "experiment":
+        from .experiment import add_parser as add_experiment_parser
 
-    add_experiment_parser(sub)
+        add_experiment_parser(sub, EMULATOR_COMMANDS["experiment"])
+    else:  # listed in ``phplc --help`` only: ``main`` builds the full one whenever it is the command
+        sub.add_parser("experiment", help=EMULATOR_COMMANDS["experiment"], add_help=False)
 
     from .autotune import add_parser as add_autotune_parser
 
@@ -150,5 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)  # the top level has no option with a value
+    args = build_parser(command).parse_args(argv)
     return int(args.func(args))

@@ -47,7 +47,7 @@ from typing import IO, Any, BinaryIO, Final, Literal, cast
 import structlog
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
-from plant_emulator.resources import package_version
+from ..version import package_version
 
 __all__ = [
     "MESSAGE_ENCODING",

@@ -13,8 +13,6 @@ from typing import Any
 
 import structlog
 
-from plant_emulator.resources import package_version
-
 from ..config import Config
 from ..engine.clock import Clock, ConfigMismatch, RealtimeClock, prepare_lockstep
 from ..engine.scan import ScanEngine
@@ -23,6 +21,7 @@ from ..log.recorder import Recorder, RecorderSettings
 from ..log.recovery import recover_directory
 from ..log.schemas import channels
 from ..log.topics import CONFIG_ATTACHMENT, METADATA_NAME
+from ..version import package_version
 from .logsetup import MirrorToRecorder
 from .metrics import MetricsExporter
 from .notify import Notifier, ScanNotifier

@@ -9,13 +9,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Final
 
-from plant_emulator.resources import package_version
-
 from ..config import Config
 from ..engine.controller import Controller
 from ..log.recorder import encode_json
 from ..log.scanrecord import inputs_from_record, output_fields
 from ..log.topics import CONFIG_ATTACHMENT
+from ..version import package_version
 from .log import Log
 
 _MISSING: Final = "<missing from the log>"
