@@ -23,7 +23,15 @@ PACKAGE = ROOT / "phplc"
 #: and the helpers at the top of the package (the config-error type, the version) sit between control and the engine.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("phplc.control",),
-    ("phplc.config", "phplc.errors", "phplc.version", "phplc.progress", "phplc.io", "phplc.log"),
+    (
+        "phplc.config",
+        "phplc.strategy_config",
+        "phplc.errors",
+        "phplc.version",
+        "phplc.progress",
+        "phplc.io",
+        "phplc.log",
+    ),
     ("phplc.engine",),
     ("phplc.ops", "phplc.replay", "phplc.tools"),
     ("phplc.cli", "phplc.demo"),

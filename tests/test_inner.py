@@ -10,7 +10,8 @@ import pytest
 from phplc.config import Config, load_config, merge_patch, parse_config
 from phplc.control.inner import CascadeInner, DirectInner, LeadLag, TrimInner, ValveFeedforward
 from phplc.control.pid import Pid
-from phplc.control.strategy import ProcessInputs, Strategy, excess_base, titration_slope
+from phplc.control.strategy import ProcessInputs, Strategy
+from phplc.control.titration import excess_base, titration_slope
 from plant_emulator.config import load_config as load_plant
 from plant_emulator.config import resolve_plant
 from plant_emulator.params import PlantParams

@@ -13,9 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from phplc.config import ModelConfig
 from phplc.control.invariant import InvariantObserver, ph_at_excess
 from phplc.control.titration import excess_base
+from phplc.strategy_config import ModelConfig
 
 K1, K2 = 1e3, 0.012
 C1, C2, CO2 = 0.052, 0.052, 0.019  # H2SO4, NaOH, CO2 per NaOH: the pilot's feeds

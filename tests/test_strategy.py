@@ -15,19 +15,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from phplc.config import Config, FeedforwardConfig, HybridConfig, load_config, merge_patch, parse_config
+from phplc.config import Config, load_config, merge_patch, parse_config
+from phplc.control.feedforward import Feedforward, kohlrausch_concentration
+from phplc.control.outer import HybridParams, ShareLoop
 from phplc.control.safety import Mode, OperatorRequest
-from phplc.control.strategy import (
-    Feedforward,
-    HybridParams,
-    ProcessInputs,
-    ShareLoop,
-    Strategy,
-    StrategyOutput,
-    kohlrausch_concentration,
-)
+from phplc.control.strategy import ProcessInputs, Strategy, StrategyOutput
 from phplc.control.titration import excess_base, titration_slope
 from phplc.engine.controller import Controller, ControllerInputs, ControllerOutputs
+from phplc.strategy_config import FeedforwardConfig, HybridConfig
 from plant_emulator import chemistry
 from plant_emulator.instruments import (
     LIMITING_MOLAR_CONDUCTIVITY,

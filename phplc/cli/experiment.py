@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any, get_args
 
-from ..config import ConfigError, StrategyKind
+from ..config import ConfigError
+from ..strategy_config import StrategyKind
 from ..tools.experiment import fmt, fmt_met, publish, run_experiment, scenario_names, write_index
 from .common import report_config_error
 

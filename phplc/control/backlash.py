@@ -39,7 +39,7 @@ __all__ = ["BacklashCompensator", "ValveCompensationParams", "ValvesParams", "ma
 
 @dataclass(frozen=True, slots=True)
 class ValveCompensationParams:
-    """One valve's play and stem servo (``phplc.config.ValveCompensation.to_params`` builds it; see there)."""
+    """One valve's play and stem servo (``phplc.strategy_config.ValveCompensation.to_params`` builds it; see there)."""
 
     backlash_pct: float
     min_reversal_pct: float

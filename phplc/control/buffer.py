@@ -28,7 +28,7 @@ __all__ = ["BufferEstimationParams", "BufferEstimator", "SettledPoint"]
 
 @dataclass(frozen=True, slots=True)
 class BufferEstimationParams:
-    """``phplc.config.BufferEstimationConfig.to_params`` builds it; the fields are documented there."""
+    """``phplc.strategy_config.BufferEstimationConfig.to_params`` builds it; the fields are documented there."""
 
     enabled: bool
     band_ph: float

@@ -432,7 +432,7 @@ class FuzzyBlock:
 
 @dataclass(frozen=True, slots=True)
 class FuzzyParams:
-    """The configured controller and its table's resolution (``phplc.config.FuzzyConfig.to_params``)."""
+    """The configured controller and its table's resolution (``phplc.strategy_config.FuzzyConfig.to_params``)."""
 
     controller: MamdaniSISO
     table_points: int

@@ -39,7 +39,7 @@ InnerStructure = Literal["pid", "trim", "direct"]
 
 @dataclass(frozen=True, slots=True)
 class FlowLoopsParams:
-    """The inner loops' settings (``phplc.config.FlowLoopsConfig.to_params``; each field is documented there)."""
+    """The inner loops' settings (``phplc.strategy_config.FlowLoopsConfig.to_params``; each field documented there)."""
 
     structure: InnerStructure
     trim_ti_s: float

@@ -34,7 +34,7 @@ __all__ = ["InvariantObserver", "ModelParams", "ph_at_excess"]
 
 @dataclass(frozen=True, slots=True)
 class ModelParams:
-    """The ``model`` strategy (``phplc.config.ModelConfig.to_params``; fields documented there)."""
+    """The ``model`` strategy (``phplc.strategy_config.ModelConfig.to_params``; fields documented there)."""
 
     tank_volume: float
     flow_time_unit_s: float

@@ -379,7 +379,7 @@ class Pid:
 
 @dataclass(frozen=True, slots=True)
 class PidParams:
-    """A configured PID (``phplc.config.PidConfig.to_params`` builds it; each field is documented there)."""
+    """A configured PID (``phplc.strategy_config.PidConfig.to_params`` builds it; each field is documented there)."""
 
     kp: float
     ki: float

@@ -24,11 +24,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import Config, PidConfig
+from ..config import Config
 from ..control.pid import PidGains
 from ..control.relay import Relay
 from ..engine.clock import Clock, ConfigMismatch, RealtimeClock, prepare_lockstep
 from ..io.modbus import TagIO
+from ..strategy_config import PidConfig
 from .relay_analysis import (
     TUNING_RULES,
     Estimator,
