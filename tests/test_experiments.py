@@ -12,24 +12,19 @@ from typing import Any
 import numpy as np
 import pytest
 
-from phplc.tools.experiment import (
+from phplc.tools.experiment_report import (
     ABSENT,
-    Target,
-    check_plant,
     disturbance_metrics,
     evaluate,
-    feed_steps,
     find,
-    load_scenario,
     lookup,
     percent_within,
     publish,
-    scenario_events,
-    scenario_names,
     step_metrics,
     within_for_good,
     write_index,
 )
+from phplc.tools.scenario import Target, check_plant, feed_steps, load_scenario, scenario_events, scenario_names
 
 from .conftest import ROOT
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from phplc.log.reader import is_finished, iter_messages
 from phplc.ops.service import Service
-from phplc.tools.experiment import FeedStep, events_toml, feed_step_event, feed_steps
+from phplc.tools.scenario import FeedStep, events_toml, feed_step_event, feed_steps
 from plant_emulator.params import PlantParams
 
 from .conftest import controller_config

@@ -9,7 +9,9 @@ from typing import Any, get_args
 
 from ..config import ConfigError
 from ..strategy_config import StrategyKind
-from ..tools.experiment import fmt, fmt_met, publish, run_experiment, scenario_names, write_index
+from ..tools.experiment import run_experiment
+from ..tools.experiment_report import fmt, fmt_met, publish, write_index
+from ..tools.scenario import scenario_names
 from .common import report_config_error
 
 

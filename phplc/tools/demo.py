@@ -23,7 +23,8 @@ from plant_emulator.resources import config_path
 
 from ..log.reader import iter_messages
 from ..log.topics import SCAN_TOPIC
-from .experiment import VariantRun, evaluate, fmt, fmt_met, load_scenario, run_metrics
+from .experiment_report import VariantRun, evaluate, fmt, fmt_met, run_metrics
+from .scenario import load_scenario
 
 HOLD_WINDOWS = ((200.0, 300.0), (700.0, 900.0))
 HOLD_TARGET = 0.99  # share of the hold windows within ±0.2 of 7
