@@ -7,15 +7,16 @@ import sys
 from pathlib import Path
 from typing import Any, get_args
 
-from ..config import ConfigError, StrategyKind
-from ..tools.experiment import fmt, fmt_met, publish, run_experiment, scenario_names, write_index
+from ..config import ConfigError
+from ..strategy_config import StrategyKind
+from ..tools.experiment import run_experiment
+from ..tools.experiment_report import fmt, fmt_met, publish, write_index
+from ..tools.scenario import scenario_names
 from .common import report_config_error
 
 
-def add_parser(sub: Any) -> None:
-    p: argparse.ArgumentParser = sub.add_parser(
-        "experiment", help="run one of the experiments against the emulator (HIL, lockstep)"
-    )
+def add_parser(sub: Any, help_line: str) -> None:
+    p: argparse.ArgumentParser = sub.add_parser("experiment", help=help_line)
     p.add_argument(
         "name",
         nargs="?",
