@@ -97,6 +97,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         port=s.port if args.port is None else args.port,
         realtime_tick_s=s.realtime_tick_s,
         speed=args.speed if args.speed is not None else s.speed,
+        modbus_server=args.modbus_server,
     )
 
     async def main() -> int:
@@ -106,7 +107,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             loop.add_signal_handler(sig, stop.set)
         try:
             await server.start()
-        except (RuntimeError, OSError) as exc:  # pymodbus raises RuntimeError when it cannot listen
+        except (RuntimeError, OSError) as exc:  # OSError: the bind; RuntimeError: pymodbus's server cannot listen
             print(f"plant-emulator: cannot serve on {server.host}:{server.port}: {exc}", file=sys.stderr)
             return 2
         if args.port_file:
@@ -196,6 +197,12 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--seed", type=int, help="noise seed (one seed reproduces a run exactly)")
     serve.add_argument("--port-file", help="write the bound port to this file once listening")
     serve.add_argument("--scenario", help="a scenario file (disturbances, faults) started at plant time 0")
+    serve.add_argument(
+        "--modbus-server",
+        choices=["phplc", "pymodbus"],
+        default="phplc",
+        help="phplc's own Modbus server (default) or pymodbus's, hosting the same device (for comparison)",
+    )
     serve.add_argument(
         "--set",
         action="append",

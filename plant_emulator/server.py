@@ -1,7 +1,7 @@
-"""The plant as a Modbus TCP device (pymodbus 3.16 ``SimDevice`` with an ``action`` callback).
+"""The plant as a Modbus TCP device: a ``phplc.io.modbus_server.RegisterDevice`` answered by ``action``.
 
 Input registers are refreshed lazily: every plant step re-encodes one register image, and the action copies it into
-the device's input block when a read arrives. Holding-register writes are validated as a whole before pymodbus stores
+the device's input block when a read arrives. Holding-register writes are validated as a whole before the server stores
 them (a partial float, a read-only or unmapped address, an out-of-range value: the write is refused with an exception
 response and nothing of it takes effect), then applied to the plant in map order with the lockstep step last, so a
 single write of [acid cmd, base cmd, step] sets the valves and then advances the plant before the response leaves.
@@ -18,8 +18,10 @@ from typing import Literal, TypeVar
 
 import structlog
 from pymodbus.constants import ExcCodes
-from pymodbus.pdu import ModbusPDU
-from pymodbus.simulator import SimDevice
+
+from phplc.io.modbus_server import ModbusServer, Refusals, RegisterDevice, Request, WriteRejected
+from phplc.io.pymodbus_hosting import PymodbusServer
+from phplc.io.server_thread import ServerThread
 
 from .faults import Scenario, SensorFault
 from .hosting import HostedPlant
@@ -36,13 +38,11 @@ from .registers import (
     RegisterSpec,
     Table,
 )
-from .tcpserver import PipelinedTcpServer, Refusals, Request, ServerThread, WriteRejected, register_device
 
 #: Upper bound of steps one write of the step register may request (bounds the time one request can take).
 MAX_STEPS_PER_WRITE = 1000
-_READ_FCS = {3, 4, 23}
-_WRITE_FCS = {6, 16, 22, 23}
 Line = Literal["acid", "base"]
+ModbusServerKind = Literal["phplc", "pymodbus"]
 T = TypeVar("T")
 
 
@@ -193,21 +193,20 @@ class EmulatorDevice:
         self._pilot().command_valve("base", 0.0)
         self.log.warning("output_watchdog_tripped", silent_s=round(self.plant.time_s - self._last_command_t, 3))
 
-    # -- pymodbus device -------------------------------------------------------------------------------------------
-    def sim_device(self) -> SimDevice:
-        """The pymodbus device: separate input and holding blocks; coils and discrete inputs refuse every request."""
-        return register_device(
+    # -- Modbus device --------------------------------------------------------------------------------------------
+    def register_device(self) -> RegisterDevice:
+        """Separate input and holding blocks; the server refuses every other table and function."""
+        return RegisterDevice.of(
             self.unit_id,
             [(s.address, s.slot_count) for s in self.regmap.table(Table.HOLDING)],
             [(s.address, s.slot_count) for s in self.regmap.table(Table.INPUT)],
             self.action,
+            self.refusals,
         )
 
     def action(self, request: Request) -> ExcCodes | None:
-        """Called by pymodbus for every request, before it reads or stores the block."""
+        """Called by the server for every request to a mapped range, before it reads or stores the block."""
         function_code, start_address, address, _, registers, set_values = request
-        if function_code in (1, 2, 5, 15):
-            return self._reject(ExcCodes.ILLEGAL_FUNCTION, f"function code {function_code} not supported")
         if set_values is None:
             self.counters.reads += 1
             image = self._input if function_code == 4 else self._holding
@@ -219,19 +218,14 @@ class EmulatorDevice:
             self._write(address, [int(v) for v in set_values])
         except WriteRejected as exc:
             return self._reject(exc.code, exc.reason)
-        # pymodbus stores set_values after we return: hand back what we decided (e.g. clear_faults reads back 0).
-        set_values[:] = self._holding[address : address + len(set_values)]  # type: ignore[assignment]
+        # The server stores set_values after we return: hand back what we decided (e.g. clear_faults reads back 0).
+        set_values[:] = self._holding[address : address + len(set_values)]
         registers[: len(self._holding) - start_address] = self._holding[start_address:]
         self.counters.writes += 1
         return None
 
     def _reject(self, code: ExcCodes, reason: str) -> ExcCodes:
         return self.refusals.refuse(code, reason)
-
-    def trace_pdu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU:
-        """Server hook on every PDU: counts and logs exception responses that pymodbus itself produced
-        (unmapped address, malformed request), so that every refused request is logged exactly once."""
-        return self.refusals.trace_pdu(sending, pdu)
 
     def _write(self, address: int, values: list[int]) -> None:
         """Validate the whole write, then apply it; raises WriteRejected and changes nothing on any problem."""
@@ -338,6 +332,7 @@ class EmulatorServer:
         port: int = 5020,
         realtime_tick_s: float = 0.05,
         speed: float = 1.0,
+        modbus_server: ModbusServerKind = "phplc",
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed must be > 0, got {speed}")
@@ -346,8 +341,9 @@ class EmulatorServer:
         self.port = port
         self.realtime_tick_s = realtime_tick_s
         self.speed = speed
+        self.modbus_server = modbus_server  # "pymodbus": pymodbus's own server, for comparison (make bench)
         self.log = structlog.get_logger("plant_emulator.server")
-        self._server: PipelinedTcpServer | None = None
+        self._server: ModbusServer | PymodbusServer | None = None
         self._clock: asyncio.Task[None] | None = None
 
     @property
@@ -358,12 +354,9 @@ class EmulatorServer:
         return self._server.bound_port
 
     async def start(self) -> None:
-        self._server = PipelinedTcpServer(
-            context=[self.device.sim_device()],
-            address=(self.host, self.port),
-            trace_pdu=self.device.trace_pdu,
-        )
-        await self._server.serve_forever(background=True)
+        hosting = ModbusServer if self.modbus_server == "phplc" else PymodbusServer
+        self._server = hosting(self.device.register_device(), self.host, self.port)
+        await self._server.start()
         self.port = self.bound_port
         if not self.device.lockstep:
             self._clock = asyncio.create_task(self._run_clock())
@@ -397,7 +390,7 @@ class EmulatorServer:
                 await self._clock
             self._clock = None
         if self._server is not None:
-            await self._server.shutdown()  # type: ignore[no-untyped-call]
+            await self._server.stop()
             self._server = None
         self.log.info("emulator_stopped", steps=self.device.counters.steps)
 

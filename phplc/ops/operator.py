@@ -27,21 +27,12 @@ from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 import structlog
 from pymodbus.constants import ExcCodes
-from pymodbus.pdu import ModbusPDU
-from pymodbus.simulator import SimDevice
-
-from plant_emulator.tcpserver import (
-    PipelinedTcpServer,
-    Refusals,
-    Request,
-    ServerThread,
-    WriteRejected,
-    register_device,
-)
 
 from ..config import Config
 from ..control.safety import Mode
 from ..engine.timing import p99
+from ..io.modbus_server import ModbusServer, Refusals, RegisterDevice, Request, WriteRejected
+from ..io.server_thread import ServerThread
 
 if TYPE_CHECKING:
     from ..engine.scan import ScanEngine
@@ -250,14 +241,14 @@ class OperatorInterface:
         self._holding_owner = {a: r for r in self._holding for a in range(r.address, r.address + r.count)}
         self.counters = OperatorCounters()
         self.log = structlog.get_logger("phplc.operator").bind(plant=cfg.plant.name)
-        self.refusals = Refusals(self.counters, self.log, "operator_request_rejected", name_code=True)
+        self.refusals = Refusals(self.counters, self.log, "operator_request_rejected")
         # Written by the scan thread only; read (copied) by the server thread.
         self._rec: dict[str, Any] | None = None
         self._lat = [math.nan] * TIMING_WINDOW
         self._exe = [math.nan] * TIMING_WINDOW
         self._n = 0
         self._p99_cache: tuple[int, float, float] = (-1, math.nan, math.nan)
-        self._server: PipelinedTcpServer | None = None
+        self._server: ModbusServer | None = None
         self._host = ServerThread("operator", self._serve, self._shutdown)
 
     # -- the scan's part: O(1), no locks, no I/O -------------------------------------------------------------------
@@ -335,13 +326,15 @@ class OperatorInterface:
             ]
         self.engine.event(float(rec["t"]), "operator_write", mode=rec["mode"], **fields)
 
-    # -- pymodbus device -------------------------------------------------------------------------------------------
-    def sim_device(self) -> SimDevice:
-        return register_device(
+    # -- Modbus device --------------------------------------------------------------------------------------------
+    def register_device(self) -> RegisterDevice:
+        return RegisterDevice.of(
             self.unit_id,
             [(r.address, r.count) for r in self._holding],
             [(r.address, r.count) for r in self._input],
             self._action,
+            self.refusals,
+            self._trace_connect,
         )
 
     def _action(self, request: Request) -> ExcCodes | None:
@@ -367,10 +360,6 @@ class OperatorInterface:
     def _reject(self, code: ExcCodes, reason: str) -> ExcCodes:
         return self.refusals.refuse(code, reason)
 
-    def _trace_pdu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU:
-        """Logs the exception responses pymodbus produced itself (unmapped address, unknown function)."""
-        return self.refusals.trace_pdu(sending, pdu)
-
     def _trace_connect(self, connected: bool) -> None:
         if connected:
             self.counters.connections += 1
@@ -389,18 +378,13 @@ class OperatorInterface:
         return self.port
 
     async def _serve(self) -> None:
-        self._server = PipelinedTcpServer(
-            context=[self.sim_device()],
-            address=(self.host, self.port),
-            trace_pdu=self._trace_pdu,
-            trace_connect=self._trace_connect,
-        )
-        await self._server.serve_forever(background=True)
+        self._server = ModbusServer(self.register_device(), self.host, self.port)
+        await self._server.start()
         self.port = self.bound_port
 
     async def _shutdown(self) -> None:
         if self._server is not None:
-            await self._server.shutdown()  # type: ignore[no-untyped-call]
+            await self._server.stop()
             self._server = None
 
     def call(self, fn: Callable[[], T], timeout_s: float = 10.0) -> T:

@@ -13,11 +13,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from pymodbus.constants import ExcCodes
-from pymodbus.simulator import SimDevice
-
-from plant_emulator.tcpserver import PipelinedTcpServer, Request, ServerThread, register_device
 
 from ..config import Tag
+from ..io.modbus_server import ModbusServer, RegisterDevice, Request
+from ..io.server_thread import ServerThread
 from .log import Log, ReplayError
 
 
@@ -77,7 +76,7 @@ class Playback:
         self.current_scan: int | None = None
         self.reads = 0
         self.writes = 0
-        self._server: PipelinedTcpServer | None = None
+        self._server: ModbusServer | None = None
         self._timeline_it: Iterator[tuple[float, float, dict[str, Any]]] | None = None
         self._first: tuple[float, float, dict[str, Any]] | None = None
         self._host = ServerThread("replay-play", self._serve, self._shutdown, self._play)
@@ -88,8 +87,8 @@ class Playback:
         return self._host.error
 
     # -- the device ------------------------------------------------------------------------------------------------
-    def _sim_device(self) -> SimDevice:
-        return register_device(
+    def _register_device(self) -> RegisterDevice:
+        return RegisterDevice.of(
             self.device.unit_id,
             [(t.address, t.count) for t in self.holding],
             [(s.tag.address, s.tag.count) for s in self.served],
@@ -98,11 +97,7 @@ class Playback:
 
     def _action(self, request: Request) -> ExcCodes | None:
         function_code, _, address, count, registers, set_values = request
-        if function_code in (1, 2, 5, 15):
-            return ExcCodes.ILLEGAL_FUNCTION
         if function_code == 4:
-            if set_values is not None:
-                return None
             if any(a in self._missing for a in range(address, address + count)):
                 return ExcCodes.GATEWAY_NO_RESPONSE  # the logged scan could not read this tag either
             registers[: len(self._image)] = self._image
@@ -180,13 +175,13 @@ class Playback:
         if self._first is None:
             return
         self._apply(self._first[2])
-        self._server = PipelinedTcpServer(context=[self._sim_device()], address=(self.host, self.port))
-        await self._server.serve_forever(background=True)
+        self._server = ModbusServer(self._register_device(), self.host, self.port)
+        await self._server.start()
         self.port = self._server.bound_port
 
     async def _shutdown(self) -> None:
         if self._server is not None:
-            await self._server.shutdown()  # type: ignore[no-untyped-call]
+            await self._server.stop()
             self._server = None
 
     async def _play(self, stop: asyncio.Event) -> None:
