@@ -17,7 +17,7 @@ from enum import StrEnum
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
-from pymodbus.client.mixin import ModbusClientMixin
+from pymodbus.client import ModbusTcpClient
 
 WordOrder = Literal["big", "little"]
 
@@ -57,11 +57,11 @@ _RAW_RANGE = {
     DType.FLOAT32: (0, 0),
 }
 _PYMODBUS_TYPE = {
-    DType.FLOAT32: ModbusClientMixin.DATATYPE.FLOAT32,
-    DType.INT16: ModbusClientMixin.DATATYPE.INT16,
-    DType.UINT16: ModbusClientMixin.DATATYPE.UINT16,
-    DType.INT32: ModbusClientMixin.DATATYPE.INT32,
-    DType.UINT32: ModbusClientMixin.DATATYPE.UINT32,
+    DType.FLOAT32: ModbusTcpClient.DATATYPE.FLOAT32,
+    DType.INT16: ModbusTcpClient.DATATYPE.INT16,
+    DType.UINT16: ModbusTcpClient.DATATYPE.UINT16,
+    DType.INT32: ModbusTcpClient.DATATYPE.INT32,
+    DType.UINT32: ModbusTcpClient.DATATYPE.UINT32,
 }
 
 
@@ -102,7 +102,7 @@ class RegisterSpec:
     def encode(self, value: float) -> list[int]:
         """Engineering value → registers."""
         if self.dtype is DType.FLOAT32:
-            return ModbusClientMixin.convert_to_registers(
+            return ModbusTcpClient.convert_to_registers(
                 float(value), _PYMODBUS_TYPE[self.dtype], word_order=self.word_order
             )
         lo, hi = self.dtype.raw_range
@@ -111,11 +111,11 @@ class RegisterSpec:
         else:
             scaled = (value - self.offset) / self.scale
             raw = lo if scaled <= lo else hi if scaled >= hi else round(scaled)
-        return ModbusClientMixin.convert_to_registers(raw, _PYMODBUS_TYPE[self.dtype], word_order=self.word_order)
+        return ModbusTcpClient.convert_to_registers(raw, _PYMODBUS_TYPE[self.dtype], word_order=self.word_order)
 
     def decode(self, registers: Sequence[int]) -> float:
         """Registers → engineering value."""
-        raw = ModbusClientMixin.convert_from_registers(
+        raw = ModbusTcpClient.convert_from_registers(
             list(registers), _PYMODBUS_TYPE[self.dtype], word_order=self.word_order
         )
         assert isinstance(raw, int | float)

@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from pymodbus import ModbusException
 from pymodbus.client import ModbusTcpClient
-from pymodbus.exceptions import ModbusException
 
 from phplc.config import Config, load_config
 from phplc.engine.scan import ScanEngine

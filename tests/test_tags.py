@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
-from pymodbus.client.mixin import ModbusClientMixin
+from pymodbus.client import ModbusTcpClient
 
 from phplc.config import DType, Tag, WordOrder, load_config
 from phplc.io.tags import (
@@ -33,7 +33,7 @@ from phplc.io.tags import (
 
 from .conftest import EMULATOR_TOML
 
-DT = ModbusClientMixin.DATATYPE
+DT = ModbusTcpClient.DATATYPE
 PYMODBUS_TYPE = {"int16": DT.INT16, "uint16": DT.UINT16, "int32": DT.INT32, "uint32": DT.UINT32, "float32": DT.FLOAT32}
 RAW_RANGE = {"int16": (-(2**15), 2**15 - 1), "uint16": (0, 2**16 - 1), "int32": (-(2**31), 2**31 - 1)}
 RAW_RANGE["uint32"] = (0, 2**32 - 1)
@@ -57,7 +57,7 @@ def tag(
 
 
 def pymodbus_decode(t: Tag, regs: list[int]) -> float:
-    v = ModbusClientMixin.convert_from_registers(regs, PYMODBUS_TYPE[t.type], word_order=t.word_order)
+    v = ModbusTcpClient.convert_from_registers(regs, PYMODBUS_TYPE[t.type], word_order=t.word_order)
     assert isinstance(v, int | float)
     return float(v)
 
@@ -89,12 +89,12 @@ def test_encode_matches_pymodbus(dtype: DType, order: WordOrder, data: st.DataOb
     t = tag(type=dtype, word_order=order)
     if dtype == "float32":
         v: float = data.draw(st.floats(width=32, allow_nan=False, allow_infinity=False))
-        expected = ModbusClientMixin.convert_to_registers(v, DT.FLOAT32, word_order=order)
+        expected = ModbusTcpClient.convert_to_registers(v, DT.FLOAT32, word_order=order)
     else:
         lo, hi = RAW_RANGE[dtype]
         n = data.draw(st.integers(lo, hi))
         v = float(n)
-        expected = ModbusClientMixin.convert_to_registers(n, PYMODBUS_TYPE[dtype], word_order=order)
+        expected = ModbusTcpClient.convert_to_registers(n, PYMODBUS_TYPE[dtype], word_order=order)
     assert engineering_to_raw(t, v) == expected
 
 
@@ -124,11 +124,11 @@ def test_known_encodings(dtype: DType, order: WordOrder, value: float, regs: lis
 def test_scaling_is_raw_times_scale_plus_offset(dtype: DType, order: WordOrder) -> None:
     t = tag(type=dtype, word_order=order, scale=0.01, offset=-5.0)
     for raw in (0, 1, 1234, RAW_RANGE[dtype][1], RAW_RANGE[dtype][0]):
-        regs = ModbusClientMixin.convert_to_registers(raw, PYMODBUS_TYPE[dtype], word_order=order)
+        regs = ModbusTcpClient.convert_to_registers(raw, PYMODBUS_TYPE[dtype], word_order=order)
         assert raw_to_engineering(t, regs) == pytest.approx(raw * 0.01 - 5.0, rel=1e-15, abs=1e-12)
         assert engineering_to_raw(t, raw * 0.01 - 5.0) == regs
     neg = tag(type=dtype, word_order=order, scale=-0.5, offset=100.0)  # a reversed-acting transmitter
-    regs = ModbusClientMixin.convert_to_registers(40, PYMODBUS_TYPE[dtype], word_order=order)
+    regs = ModbusTcpClient.convert_to_registers(40, PYMODBUS_TYPE[dtype], word_order=order)
     assert raw_to_engineering(neg, regs) == 80.0
     assert engineering_to_raw(neg, 80.0) == regs
 

@@ -15,8 +15,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import structlog
+from pymodbus import ModbusException
 from pymodbus.client import ModbusTcpClient
-from pymodbus.exceptions import ModbusException
 
 from ..config import Config, Device, Tag
 from .tags import (
