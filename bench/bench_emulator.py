@@ -1,13 +1,17 @@
-"""Emulator throughput over real TCP: lockstep steps per second seen by a bare pymodbus client.
+"""Emulator throughput over real TCP: lockstep steps per second seen by a bare pymodbus client, on our Modbus
+server and on pymodbus's own hosting the same device, side by side.
 
-The emulator runs as its own process (``plant-emulator serve --lockstep``), as users run it; the client does what a
-lockstep scan needs at least: one read of the input block and one write of [valve commands, step].
+The emulator runs as its own process (``plant-emulator serve --lockstep [--modbus-server pymodbus]``), as users run
+it; the client does what a lockstep scan needs at least: one read of the input block and one write of [valve
+commands, step]. The two servers' rounds are interleaved, so both see the same machine load.
 """
 
 from __future__ import annotations
 
 import json
+import socket
 import statistics
+import struct
 import sys
 import time
 from pathlib import Path
@@ -30,18 +34,61 @@ def steps_per_s(client: ModbusTcpClient, n: int, start: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def raw_steps_per_s(sock: socket.socket, n: int, start: int) -> float:
+    """The same round trips from a client of a few struct calls: the server's share of the time, without
+    pymodbus's client (most of the figure above)."""
+    read = struct.pack(">HHHBBHH", 1, 0, 6, 1, 4, 0, 22)
+    t0 = time.perf_counter()
+    for k in range(n):
+        sock.sendall(read)
+        _recv(sock, 9 + 44)
+        step = (start + k + 1) % 65536
+        sock.sendall(struct.pack(">HHHBBHHB5H", 2, 0, 17, 1, 16, 0, 5, 10, 0x41C8, 0, 0x4248, 0, step))
+        _recv(sock, 12)
+    return n / (time.perf_counter() - t0)
+
+
+def _recv(sock: socket.socket, size: int) -> None:
+    got = b""
+    while len(got) < size:
+        chunk = sock.recv(size - len(got))
+        assert chunk, "connection closed"
+        got += chunk
+    assert got[7] < 0x80, f"exception response {got!r}"
+
+
 def run(quick: bool = False) -> dict[str, float]:
-    with EmulatorProcess("--lockstep") as emu:
-        client = ModbusTcpClient("127.0.0.1", port=emu.port, timeout=2, retries=0)
-        assert client.connect()
-        n = 200 if quick else 2000
+    n = 200 if quick else 2000
+    rates: dict[str, list[float]] = {k: [] for k in ("phplc", "pymodbus", "phplc_raw", "pymodbus_raw")}
+    with (
+        EmulatorProcess("--lockstep") as ours,
+        EmulatorProcess("--lockstep", "--modbus-server", "pymodbus") as theirs,
+    ):
+        clients, socks = {}, {}
+        for kind, emu in (("phplc", ours), ("pymodbus", theirs)):
+            clients[kind] = ModbusTcpClient("127.0.0.1", port=emu.port, timeout=2, retries=0)
+            assert clients[kind].connect()
+            socks[kind] = socket.create_connection(("127.0.0.1", emu.port), timeout=2)
+            socks[kind].setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         counter = 0
-        rates = []
         for _ in range(3 if quick else 7):
-            rates.append(steps_per_s(client, n, counter))
-            counter += n
-        client.close()
-    return {"emulator_lockstep_steps_per_s": statistics.median(rates)}
+            for kind, client in clients.items():
+                rates[kind].append(steps_per_s(client, n, counter))
+                rates[f"{kind}_raw"].append(raw_steps_per_s(socks[kind], n, counter + n))
+            counter += 2 * n
+        for client in clients.values():
+            client.close()
+        for sock in socks.values():
+            sock.close()
+    m = {kind: statistics.median(r) for kind, r in rates.items()}
+    return {
+        "emulator_lockstep_steps_per_s": m["phplc"],
+        "emulator_lockstep_steps_per_s_pymodbus_server": m["pymodbus"],
+        "emulator_server_speedup_vs_pymodbus": m["phplc"] / m["pymodbus"],
+        "emulator_lockstep_steps_per_s_raw_client": m["phplc_raw"],
+        "emulator_lockstep_steps_per_s_raw_client_pymodbus_server": m["pymodbus_raw"],
+        "emulator_server_speedup_vs_pymodbus_raw_client": m["phplc_raw"] / m["pymodbus_raw"],
+    }
 
 
 if __name__ == "__main__":
