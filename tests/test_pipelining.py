@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -288,3 +289,18 @@ def test_pymodbus_server_answers_a_bad_frame_out_of_order() -> None:
         assert [g[0] for g in got] == [2, 1, 3]
     finally:
         emu.stop()
+
+
+def test_a_long_burst_is_answered_in_order_in_bounded_batches(make_emulator: EmulatorFactory) -> None:
+    """3000 reads sent at once by one thread while another reads: more than one batch of the server and more
+    responses than its write buffer holds, so reading pauses and resumes; every answer arrives, in order."""
+    emu = make_emulator(lockstep=True)
+    n = 3000
+    burst = b"".join(request(k, 1, 4, 0, 22) for k in range(n))
+    with socket.create_connection(("127.0.0.1", emu.port), timeout=10) as sock:
+        sender = threading.Thread(target=sock.sendall, args=(burst,), daemon=True)
+        sender.start()
+        got = read_responses(sock, n, timeout_s=20.0)
+        sender.join(5.0)
+    assert [g[0] for g in got] == list(range(n))
+    assert all(g[1] == 4 and g[2][0] == 44 for g in got)
