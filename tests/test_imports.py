@@ -239,9 +239,7 @@ def _emulator_side() -> dict[str, str]:
 
 
 def test_only_the_emulator_tools_import_the_emulator() -> None:
-    """Known violations until the Modbus-server change is merged: phplc/ops/operator.py and phplc/replay/playback.py
-    import plant_emulator.tcpserver (and so does every module above them); that change moves the server into
-    phplc/io/, and this test and the next group then pass."""
+    """Every phplc module that reaches plant_emulator, directly or through other phplc modules, is an emulator tool."""
     side = _emulator_side()
     assert set(side) & EMULATOR_TOOLS, "the walk found no import of plant_emulator at all"  # not vacuous
     offenders = [f"{m} ({FILES[m].relative_to(ROOT)} {why})" for m, why in side.items() if m not in EMULATOR_TOOLS]
@@ -295,7 +293,7 @@ def _without_emulator(*argv: str) -> subprocess.CompletedProcess[str]:
     ],
 )
 def test_the_controller_commands_run_without_the_emulator(argv: list[str], status: int, out: str) -> None:
-    """Fails until the Modbus-server change is merged (replay's playback imports plant_emulator.tcpserver)."""
+    """The controller's own commands, with ``import plant_emulator`` made to fail: they run, and load none of it."""
     proc = _without_emulator(*argv)
     assert proc.returncode == status, proc.stderr[-2000:]
     assert out in proc.stdout + proc.stderr and "LOADED []" in proc.stderr, proc.stderr[-2000:]

@@ -16,8 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from plant_emulator.devices.config import load_config as load_plant_config
 from plant_emulator.devices.config import resolve_plant
-from plant_emulator.plants.faults import Scenario as EventScenario
 from plant_emulator.devices.hosting import make_plant
+from plant_emulator.plants.faults import Scenario as EventScenario
 from plant_emulator.resources import config_path
 
 from ..errors import ConfigError
