@@ -45,10 +45,12 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def lockstep(quick: bool, work: Path) -> dict[str, float]:
-    with EmulatorProcess("--lockstep") as emu:
+def lockstep(quick: bool, work: Path, *server: str, memory: bool = True) -> dict[str, float]:
+    """The controller's lockstep scan against the emulator (``server``: its extra arguments, e.g. the pymodbus
+    server) beside the bare two-transaction step, interleaved; with ``memory``, RSS over a long run."""
+    with EmulatorProcess("--lockstep", *server) as emu:
         port = emu.port
-        svc = Service(config(port, work / "lockstep"))
+        svc = Service(config(port, work / ("lockstep" + "-".join(server))))
         engine = svc.start()
         client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
         assert client.connect()
@@ -64,7 +66,7 @@ def lockstep(quick: bool, work: Path) -> dict[str, float]:
             full.append((time.perf_counter() - t0) / n)
         client.close()
         # memory: RSS after 10 % and at the end of a long run
-        long_n = 5000 if quick else 100_000
+        long_n = (5000 if quick else 100_000) if memory else 0
         rss_at = {}
         for k in range(long_n):
             engine.scan_once()
@@ -72,15 +74,17 @@ def lockstep(quick: bool, work: Path) -> dict[str, float]:
                 rss_at[k + 1] = rss_mb()
         result = svc.stop()
         a, b = statistics.median(bare), statistics.median(full)
-        return {
+        out = {
             "lockstep_bare_us_per_step": a * 1e6,
             "lockstep_scan_us": b * 1e6,
             "lockstep_overhead_ratio": b / a,
             "lockstep_scans_per_s": 1 / b,
-            "rss_growth_mb": rss_at[long_n] - rss_at[long_n // 10],
-            "rss_scans": float(long_n),
             "lockstep_dropped": float(result.dropped),
         }
+        if memory:
+            out["rss_growth_mb"] = rss_at[long_n] - rss_at[long_n // 10]
+            out["rss_scans"] = float(long_n)
+        return out
 
 
 def realtime(period: float, duration: float, work: Path) -> dict[str, float]:
@@ -119,6 +123,9 @@ def run(quick: bool = False) -> dict[str, float]:
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(40))
     work = Path(tempfile.mkdtemp(prefix="phplc-bench-"))
     out = lockstep(quick, work)
+    theirs = lockstep(quick, work, "--modbus-server", "pymodbus", memory=False)  # the same scans on pymodbus's server
+    out.update({f"{k}_pymodbus_server": v for k, v in theirs.items()})
+    out["lockstep_speedup_vs_pymodbus_server"] = out["lockstep_scans_per_s"] / theirs["lockstep_scans_per_s"]
     for period, duration, tag in ((0.1, 3.0 if quick else 60.0, "100"), (0.01, 2.0 if quick else 20.0, "10")):
         rt = realtime(period, duration, work)
         out[f"rt_latency_p99_ms_{tag}"] = rt["latency_p99_ms"]

@@ -1,14 +1,15 @@
 """The built wheel, installed into a fresh venv outside the source tree: every command must find its data there.
 
 ``python -m build`` (sdist, then the wheel from the sdist, as a release does); the wheel goes into a fresh venv with
-its declared dependencies, the lock (requirements.lock) as constraints, so they are the tested versions. Then, from
-a directory outside the tree: ``plant-emulator serve --lockstep``, ``phplc run --config <the installed example> --clock
-lockstep --duration 60`` against it, and ``phplc experiment step --short``.
+its declared dependencies, the lock's versions (requirements.lock) as constraints, so they are the tested ones.
+Then, from a directory outside the tree: ``plant-emulator serve --lockstep``, ``phplc run --config <the installed
+example> --clock lockstep --duration 60`` against it, and ``phplc experiment step --short``.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -43,8 +44,13 @@ def venv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     # The wheel with its dependencies, resolved by pip against the lock as constraints (the tested versions): that
     # checks the wheel's own metadata too (a dependency it forgot to declare would be missing here).
     pip = [str(py), "-m", "pip", "install", "--quiet", "--disable-pip-version-check"]
+    # The lock's versions as constraints (pip applies the hashes of a constraints file unevenly: the hash-checked
+    # installs are make setup's and deploy/install.sh's).
+    pins = re.findall(r"^[A-Za-z0-9_.-]+==\S+", (ROOT / "requirements.lock").read_text(), re.M)
+    constraints = work / "constraints.txt"
+    constraints.write_text("\n".join(pins) + "\n")
     wanted = f"phplc[plot] @ {wheel.as_uri()}"  # plot: `phplc experiment` draws its report
-    subprocess.run([*pip, "-c", str(ROOT / "requirements.lock"), wanted], check=True, timeout=600)
+    subprocess.run([*pip, "-c", str(constraints), wanted], check=True, timeout=600)
     yield env_dir
 
 

@@ -1,6 +1,6 @@
 """Our Modbus TCP server (asyncio + struct): the emulator, the operator interface and the log playback serve
-through it. pymodbus's server is kept only for comparison (``pymodbus_hosting``); we do not build on its
-internals, which change in patch releases (3.16.3 broke a subclass of its request handler).
+through it. pymodbus's server is kept only for comparison (the emulator's ``devices/pymodbus_hosting.py``); we do
+not build on its internals, which change in patch releases (3.16.3 broke a subclass of its request handler).
 
 A device is holding and input register blocks, answered by one synchronous callback (``RegisterDevice``). The
 server answers every request of a connection in arrival order — several in one TCP segment, one split across

@@ -20,12 +20,12 @@ import structlog
 from pymodbus.constants import ExcCodes
 
 from phplc.io.modbus_server import ModbusServer, Refusals, RegisterDevice, Request, WriteRejected
-from phplc.io.pymodbus_hosting import PymodbusServer
 from phplc.io.server_thread import ServerThread
 
 from ..plants.faults import Scenario, SensorFault
 from ..plants.plant import Plant, PlantSnapshot
 from .hosting import HostedPlant
+from .pymodbus_hosting import PymodbusServer
 from .registers import (
     FAULTABLE_SENSORS,
     STATUS_ACID_PUMP,

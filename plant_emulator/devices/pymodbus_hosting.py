@@ -1,7 +1,8 @@
-"""The same ``RegisterDevice`` hosted on pymodbus's own server, through its public API only
+"""The emulator's device hosted on pymodbus's own server, through its public API only
 (``pymodbus.server.ModbusTcpServer`` + ``pymodbus.simulator.SimDevice``): kept to compare against our server
-(``make bench``, tests/test_pipelining.py), not to serve. pymodbus 3.16 answers only the first request of a TCP
-segment that holds several, which is why ``modbus_server.ModbusServer`` exists.
+(``plant-emulator serve --modbus-server pymodbus``, ``make bench``, tests/test_pipelining.py), not to serve.
+pymodbus 3.16.3 answers a burst of requests in order but a bad frame's exception ahead of the frames before it,
+and costs more per request (docs/architecture.md, "The Modbus server").
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from pymodbus.pdu import ExceptionResponse, ModbusPDU
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from .modbus_server import SUPPORTED, RegisterDevice, Request
+from phplc.io.modbus_server import SUPPORTED, RegisterDevice, Request
 
 
 class _Trace:
