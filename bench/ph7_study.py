@@ -1,8 +1,8 @@
 """``make ph7-study``: what stops the hybrid loop holding pH 7 ± 0.2 on the emulator, measured.
 
 The production control blocks (phplc.engine.controller.Controller, config/emulator.toml) run against the
-production plant model (plant_emulator.plants.plant.Plant, config/plants/pilot-ideal.toml: the unbuffered plant this study
-is about) in lockstep, in one process: the same blocks and the same plant as ``phplc run`` against
+production plant model (plant_emulator.plants.plant.Plant, config/plants/pilot-ideal.toml: the unbuffered plant
+this study is about) in lockstep, in one process: the same blocks and the same plant as ``phplc run`` against
 ``plant-emulator serve --lockstep``, minus Modbus, which changes nothing in the physics and would make the sweep 30×
 slower (tests/test_closed_loop.py runs the shipped and the quiet-meter cases over TCP).
 Variants change either the controller (backlash compensation, characterizer, flow-loop tuning, the pH loop's
