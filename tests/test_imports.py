@@ -382,3 +382,13 @@ def test_only_the_public_pymodbus_api_is_imported() -> None:
         elif name is not None and name != "*" and name not in PUBLIC_NAMES[module]:
             bad.append(f"{file}:{line}: {module}.{name} is not in its public names")
     assert not bad, "pymodbus internals imported:\n" + "\n".join(bad)
+
+
+#: A module does one job; past this many lines it is doing several (the same bound as tests/test_emulator_imports.py).
+MAX_LINES = 650
+
+
+@pytest.mark.parametrize("module", sorted(GRAPH))
+def test_no_module_is_over_650_lines(module: str) -> None:
+    n = len(FILES[module].read_text(encoding="utf-8").splitlines())
+    assert n <= MAX_LINES, f"{module} is {n} lines (> {MAX_LINES}): split it by role"
