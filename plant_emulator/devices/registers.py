@@ -86,6 +86,7 @@ class RegisterSpec:
     maximum: float | None = None
     word_order: WordOrder = "big"
     slot: int = 0  # registers reserved for the tag (0: its own count); an int16 override keeps a float's slot
+    mirror_of: str | None = None  # a read-only holding copy of this input register (FC 23 reads holding only)
 
     @property
     def count(self) -> int:
@@ -97,7 +98,7 @@ class RegisterSpec:
 
     @property
     def writable(self) -> bool:
-        return self.table is Table.HOLDING
+        return self.table is Table.HOLDING and self.mirror_of is None
 
     def encode(self, value: float) -> list[int]:
         """Engineering value → registers."""
@@ -147,6 +148,7 @@ class RegisterSpec:
             "access": "rw" if self.writable else "r",
             "min": self.minimum,
             "max": self.maximum,
+            "mirror_of": self.mirror_of,
             "description": self.description,
         }
 
@@ -166,6 +168,24 @@ def holding_register(
 
 
 _inp, _hold = input_register, holding_register
+
+#: Holding address of the read-only mirror of input register 0, in every map. Modbus function 23 (read/write
+#: multiple registers) reads holding registers only: the mirror lets one transaction carry the valve commands and
+#: the lockstep step and return the inputs after the step. Each mirror register is its input's name + ``_mirror``.
+INPUT_MIRROR_BASE = 100
+MIRROR_SUFFIX = "_mirror"
+
+
+def mirror_register(spec: RegisterSpec) -> RegisterSpec:
+    """The read-only holding copy of input register ``spec``, same encoding, at ``INPUT_MIRROR_BASE`` + address."""
+    return replace(
+        spec,
+        name=spec.name + MIRROR_SUFFIX,
+        table=Table.HOLDING,
+        address=INPUT_MIRROR_BASE + spec.address,
+        description=f"read-only mirror of input register {spec.name} (for FC 23)",
+        mirror_of=spec.name,
+    )
 
 
 F32, U16, U32 = DType.FLOAT32, DType.UINT16, DType.UINT32
@@ -311,7 +331,8 @@ class RegisterMap:
     def build(
         cls, settings: ModbusMapSettings | None = None, base: Sequence[RegisterSpec] = DEFAULT_MAP
     ) -> RegisterMap:
-        """The ``base`` map (default: the pilot's) with the configured word order and encoding overrides applied."""
+        """The ``base`` map (default: the pilot's) with the configured word order and encoding overrides applied,
+        and the input registers' holding mirror (``mirror_register``) after it."""
         settings = settings or ModbusMapSettings()
         unknown = sorted(set(settings.encodings) - {s.name for s in base})
         if unknown:
@@ -323,6 +344,7 @@ class RegisterMap:
             if enc is not None:
                 spec = replace(spec, dtype=enc.type, scale=enc.scale, offset=enc.offset)
             specs.append(spec)
+        specs += [mirror_register(s) for s in specs if s.table is Table.INPUT]
         return cls(specs)
 
     def owner(self, table: Table, address: int) -> RegisterSpec | None:
@@ -330,6 +352,10 @@ class RegisterMap:
 
     def table(self, table: Table) -> list[RegisterSpec]:
         return [s for s in self.specs if s.table is table]
+
+    def mirror(self) -> tuple[int, int]:
+        """(address, count) of the input registers' holding mirror: the input image, copied."""
+        return INPUT_MIRROR_BASE, self.extent(Table.INPUT)
 
     def extent(self, table: Table) -> int:
         """Number of registers from address 0 up to the end of the table's last tag."""

@@ -5,6 +5,8 @@ the device's input block when a read arrives. Holding-register writes are valida
 them (a partial float, a read-only or unmapped address, an out-of-range value: the write is refused with an exception
 response and nothing of it takes effect), then applied to the plant in map order with the lockstep step last, so a
 single write of [acid cmd, base cmd, step] sets the valves and then advances the plant before the response leaves.
+The input registers are mirrored read-only in the holding table (``registers.INPUT_MIRROR_BASE``), so one FC 23
+(read/write multiple) is write, step, read: the valve commands, the step, and the inputs of the stepped plant.
 """
 
 from __future__ import annotations
@@ -98,7 +100,9 @@ class EmulatorDevice:
         self.log = structlog.get_logger("plant_emulator.device")
         self.refusals = Refusals(self.counters, self.log, "request_rejected")
         self._holding = regmap.encode_image(Table.HOLDING, self._initial_holding())
-        self._input = regmap.encode_image(Table.INPUT, self._inputs())
+        mirror_at, mirror_n = regmap.mirror()
+        self._mirror = slice(mirror_at, mirror_at + mirror_n)
+        self.refresh_inputs()
 
     # -- register images -------------------------------------------------------------------------------------------
     def _pilot(self) -> Plant:
@@ -155,7 +159,9 @@ class EmulatorDevice:
         }
 
     def refresh_inputs(self) -> None:
+        """Re-encode the input image and its holding mirror (what FC 3 and FC 23 read of it)."""
         self._input = self.regmap.encode_image(Table.INPUT, self._inputs())
+        self._holding[self._mirror] = self._input
 
     def input_image(self) -> list[int]:
         return list(self._input)
@@ -235,6 +241,8 @@ class EmulatorDevice:
             spec = self.regmap.owner(Table.HOLDING, a)
             if spec is None:
                 raise WriteRejected(ExcCodes.ILLEGAL_ADDRESS, f"holding register {a} is not mapped")
+            if not spec.writable:
+                raise WriteRejected(ExcCodes.ILLEGAL_ADDRESS, f"{spec.name} is read-only (mirror of {spec.mirror_of})")
             if spec.address < address or spec.address + spec.count > end:
                 raise WriteRejected(
                     ExcCodes.ILLEGAL_ADDRESS,
