@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, StrictBool, ValidationError, field_validator, model_validator
 
 from .control.outer import StrategyParams
 from .control.safety import SafetyParams
@@ -57,6 +57,18 @@ class Device(Model):
     reconnect_min_s: float = Field(0.5, gt=0, description="first reconnect back-off")
     reconnect_max_s: float = Field(10.0, gt=0, description="longest reconnect back-off")
     max_gap: int = Field(0, ge=0, le=16, description="unmapped registers a coalesced read may bridge")
+    read_write_multiple: StrictBool = Field(
+        False,
+        description="the device answers FC 23 (read/write multiple registers): in lockstep, one transaction per scan "
+        "writes the outputs and the step and reads back the inputs after the step (off: a real PLC may lack FC 23)",
+    )
+    input_mirror: int | None = Field(
+        None,
+        ge=0,
+        le=65535,
+        description="holding address at which the device mirrors its input register 0 (FC 23 reads holding "
+        "registers only); unset: input-table tags are never read by FC 23",
+    )
 
 
 class Tag(Model):

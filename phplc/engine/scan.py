@@ -18,7 +18,7 @@ import structlog
 from ..config import Config
 from ..control.safety import Mode, OperatorRequest
 from ..control.signals import ControllerInputs
-from ..io.modbus import LinkStats, TagIO
+from ..io.modbus import LinkStats, ReadResult, TagIO
 from ..log.scanrecord import scan_record
 from ..log.topics import EVENT_TOPIC, SCAN_TOPIC, STATS_TOPIC
 from .clock import Clock, LockstepClock, Tick
@@ -96,6 +96,9 @@ class ScanEngine:
         self._band = {"lo": cfg.safety.ph_low_alarm, "hi": cfg.safety.ph_high_alarm}
         self._t = 0.0  # the current scan's time, for now_ns
         self._virtual = isinstance(clock, LockstepClock)
+        # Lockstep: the inputs the last scan's FC 23 read after its step (nothing moves the plant between scans),
+        # so a scan is one transaction; None: read them (the first scan, a device without FC 23, a failed one).
+        self._next_read: ReadResult | None = None
         # The run's wall-clock start: every channel's log time is epoch_ns + scan time (s → ns), so Foxglove sees
         # one timeline. Real time: the wall clock at each scan's deadline; lockstep: the start plus plant time.
         self.epoch_ns = time.time_ns()
@@ -121,7 +124,8 @@ class ScanEngine:
         tick = self.clock.wait()
         self._t = tick.t
         t_start = time.perf_counter()
-        read = self.io.read_all()
+        read = self._next_read or self.io.read_all()
+        self._next_read = None
         values = read.values
 
         def v(tag: str) -> float:
@@ -140,7 +144,10 @@ class ScanEngine:
         )
         y = self.controller.step(x)
         outputs = {**self.cfg.bindings.output_values(y.acid_valve, y.base_valve), **self.clock.step_outputs()}
-        failures = self.io.write(outputs, skip=read.lost)
+        if self._virtual:  # one FC 23 where the device allows it: the step's write returns the next scan's inputs
+            failures, self._next_read = self.io.write_read(outputs, skip=read.lost)
+        else:
+            failures = self.io.write(outputs, skip=read.lost)
         self.clock.after_write(not failures)
         exec_s = time.perf_counter() - t_start
         self.stats.add(tick.latency_s, exec_s, tick.missed)
@@ -223,6 +230,7 @@ class ScanEngine:
         stop = stop or threading.Event()
         max_scans = None if duration_s is None else math.floor(duration_s / self.clock.period + 1e-9)
         self.clock.start()
+        self._next_read = None
         self.epoch_ns = time.time_ns()  # paired with the clock's start: scan k's deadline is epoch + k·period
         n = 0
         while not stop.is_set() and (max_scans is None or n < max_scans):
@@ -236,4 +244,5 @@ class ScanEngine:
     def write_safe_outputs(self) -> list[str]:
         """Drive the valves to their safe positions (shutdown, fatal error)."""
         s = self.cfg.safety
+        self._next_read = None  # the plant may change before another scan reads it
         return self.io.write(self.cfg.bindings.output_values(s.safe_acid_valve, s.safe_base_valve))

@@ -17,17 +17,20 @@ from dataclasses import dataclass, field
 import structlog
 from pymodbus import ModbusException
 from pymodbus.client import ModbusTcpClient
+from pymodbus.constants import ExcCodes
 
 from ..config import Config, Device, Tag
 from .tags import (
     BAD_COMM,
     Block,
     Quality,
+    ReadWritePlan,
     StaleDetector,
     TagValue,
     bad_block,
     coalesce,
     decode_block,
+    read_write_plan,
     write_blocks,
     write_plan,
 )
@@ -155,6 +158,39 @@ class DeviceLink:
             return self._fail(f"exception response {rr} writing {address}+{len(registers)}", Quality.EXCEPTION)
         return Quality.GOOD
 
+    def write_read(
+        self, address: int, registers: Sequence[int], read_at: int, count: int
+    ) -> list[int] | Quality | None:
+        """FC 23: write ``registers`` at ``address``, then read ``count`` holding registers at ``read_at``, in one
+        transaction. None: the device does not implement FC 23 (exception ILLEGAL_FUNCTION); nothing was written,
+        it is not a failure, and the caller goes back to separate requests."""
+        if not self._up.is_set():
+            return Quality.COMM_ERROR
+        self.stats.requests += 1
+        try:
+            rr = self.client.readwrite_registers(
+                read_address=read_at,
+                read_count=count,
+                write_address=address,
+                values=list(registers),
+                device_id=self.device.unit_id,
+            )
+        except ModbusException as exc:
+            return self._fail(str(exc), _classify(exc))
+        except OSError as exc:
+            return self._fail(str(exc), Quality.COMM_ERROR)
+        if rr.isError():
+            if getattr(rr, "exception_code", None) == ExcCodes.ILLEGAL_FUNCTION:
+                return None
+            return self._fail(
+                f"exception response {rr} to read/write {read_at}+{count} / {address}+{len(registers)}",
+                Quality.EXCEPTION,
+            )
+        regs = list(rr.registers)
+        if len(regs) != count:
+            return self._fail(f"short answer: {len(regs)} of {count} registers", Quality.COMM_ERROR)
+        return regs
+
 
 def _classify(exc: ModbusException) -> Quality:
     text = str(exc).lower()
@@ -184,6 +220,10 @@ class TagIO:
             self.read_blocks += coalesce(mine, max_gap=dev.max_gap)
         self.stale = StaleDetector(read_tags)
         self._plans: dict[tuple[str, ...], list[Block]] = {}
+        self._rw_plans: dict[tuple[str, ...], ReadWritePlan | None] = {}
+        self._devices = {d.name: d for d in cfg.devices}
+        self._no_fc23: set[str] = set()  # devices that answered FC 23 with ILLEGAL_FUNCTION
+        self.log = structlog.get_logger("phplc.io")
 
     def start(self, wait_s: float = 0.0) -> bool:
         deadline = time.monotonic() + wait_s
@@ -219,6 +259,47 @@ class TagIO:
         self.stale.apply(values)
         return ReadResult(values, not failures, failures, frozenset(lost))
 
+    def _write_plan(self, key: tuple[str, ...]) -> list[Block]:
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = self._plans[key] = write_plan(self.tags, key)
+        return plan
+
+    def read_write_plan(self, outputs: Iterable[str]) -> ReadWritePlan | None:
+        """The FC 23 transaction that writes these outputs and reads every input, or None (``tags.read_write_plan``:
+        the device must allow it, the inputs fit one read block and the outputs one write block)."""
+        key = tuple(outputs)
+        if key not in self._rw_plans:
+            plan = self._write_plan(key)
+            device = self._devices.get(plan[0].device) if plan else None
+            self._rw_plans[key] = None if device is None else read_write_plan(device, self.read_blocks, plan)
+        rw = self._rw_plans[key]
+        return None if rw is None or rw.write.device in self._no_fc23 else rw
+
+    def write_read(self, outputs: Mapping[str, float], skip: Iterable[str] = ()) -> tuple[list[str], ReadResult | None]:
+        """Write the outputs and read every input after the write, in one FC 23 transaction when the plan allows
+        (lockstep: the read is the plant after the step the write carries, i.e. the next scan's inputs). Returns
+        the write's failures and that read; None: no read was made (no FC 23 plan, or it failed), so the next scan
+        reads as usual. A device that answers ILLEGAL_FUNCTION is not asked again (logged once) and the write goes
+        out as ``write`` sends it."""
+        plan = self.read_write_plan(outputs)
+        if plan is None:
+            return self.write(outputs, skip), None
+        w, r = plan.write, plan.read
+        if w.device in set(skip):
+            return [f"{w.device}/{w.table}/{w.start}+{w.count}: {Quality.COMM_ERROR.value}"], None
+        ((_, regs),) = write_blocks(self.tags, outputs, [w])
+        got = self.links[w.device].write_read(w.start, regs, plan.read_at, r.count)
+        if got is None:
+            self.log.warning("read_write_multiple_unsupported", device=w.device, fallback="separate read and write")
+            self._no_fc23.add(w.device)
+            return self.write(outputs, skip), None
+        if isinstance(got, Quality):
+            return [f"{w.device}/read_write/{w.start}+{w.count},{plan.read_at}+{r.count}: {got.value}"], None
+        values = decode_block(r, got)
+        self.stale.apply(values)
+        return [], ReadResult(values, True)
+
     def write(self, outputs: Mapping[str, float], skip: Iterable[str] = ()) -> list[str]:
         """Write output values (engineering units); returns the failures (empty when all went through).
 
@@ -226,10 +307,7 @@ class TagIO:
         """
         failures = []
         lost = set(skip)
-        key = tuple(outputs)
-        plan = self._plans.get(key)
-        if plan is None:
-            plan = self._plans[key] = write_plan(self.tags, key)
+        plan = self._write_plan(tuple(outputs))
         for block, regs in write_blocks(self.tags, outputs, plan):
             q = Quality.COMM_ERROR if block.device in lost else self.links[block.device].write(block.start, regs)
             if q is not Quality.GOOD:

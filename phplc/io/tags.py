@@ -13,12 +13,13 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
-from ..config import Tag
+from ..config import Device, Tag
 from ..control.perscan import per_scan
 
-#: Modbus allows at most 125 registers in one read and 123 in one write (FC3/FC4, FC16).
+#: Modbus allows at most 125 registers in one read and 123 in one write (FC3/FC4, FC16); FC 23 writes at most 121.
 MAX_READ_REGISTERS = 125
 MAX_WRITE_REGISTERS = 123
+MAX_READ_WRITE_REGISTERS = 121
 
 _FORMATS = {"int16": ">h", "uint16": ">H", "int32": ">i", "uint32": ">I", "float32": ">f"}
 _RAW_RANGE = {
@@ -179,6 +180,38 @@ def write_blocks(
             regs[off : off + tag.count] = encoded[tag.name]
         out.append((block, regs))
     return out
+
+
+@dataclass(frozen=True, slots=True)
+class ReadWritePlan:
+    """One FC 23 transaction in place of a scan's write and the next scan's read: ``write`` first, then ``read``
+    (its tags' own table and addresses, for decoding) from holding address ``read_at``."""
+
+    write: Block
+    read: Block
+    read_at: int
+
+
+def read_write_plan(device: Device, read: Sequence[Block], write: Sequence[Block]) -> ReadWritePlan | None:
+    """The FC 23 plan for these blocks, or None when today's transactions must stay: the device must allow FC 23
+    (``read_write_multiple``), every input must fit one read block and every output one write block, both on it.
+    FC 23 reads holding registers, so an input-table block needs the device's ``input_mirror``."""
+    if not device.read_write_multiple or len(read) != 1 or len(write) != 1:
+        return None
+    r, w = read[0], write[0]
+    if r.device != device.name or w.device != device.name or w.table != "holding":
+        return None
+    if w.count > MAX_READ_WRITE_REGISTERS:
+        return None
+    if r.table == "holding":
+        at = r.start
+    elif device.input_mirror is not None:
+        at = device.input_mirror + r.start
+    else:
+        return None
+    if at + r.count > 65536:
+        return None
+    return ReadWritePlan(w, r, at)
 
 
 class StaleDetector:
