@@ -84,6 +84,21 @@ def test_emulator_config_agrees_with_the_emulator_register_map(config_name: str,
         if tag.table == "holding":
             assert reg["access"] == "rw"
     assert outputs and all(cfg.tag(name).table == "holding" for name in outputs)
+    # FC 23 reads the input tags from the emulator's read-only holding mirror: where the config says it is
+    dev = cfg.devices[0]
+    assert dev.read_write_multiple and dev.input_mirror is not None, "every config that talks to the emulator"
+    for tag in cfg.tags:
+        if tag.table != "input":
+            continue
+        mirror = emulator[tag.name + "_mirror"]
+        assert (mirror["table"], mirror["address"], mirror["type"], mirror["word_order"], mirror["access"]) == (
+            "holding",
+            dev.input_mirror + tag.address,
+            tag.type,
+            tag.word_order,
+            "r",
+        ), tag.name
+        assert mirror["mirror_of"] == tag.name
 
 
 def base() -> dict[str, Any]:

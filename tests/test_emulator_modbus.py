@@ -310,7 +310,8 @@ def test_registers_json_cli_lists_the_map() -> None:
     ).stdout
     doc = json.loads(out)
     names = [r["name"] for r in doc["registers"]]
-    assert names == [s.name for s in DEFAULT_MAP]
+    inputs = [s.name for s in DEFAULT_MAP if s.table is Table.INPUT]
+    assert names == [s.name for s in DEFAULT_MAP] + [n + "_mirror" for n in inputs]
     ph = doc["registers"][0]
     assert ph == {**ph, "table": "input", "address": 0, "count": 2, "type": "float32", "access": "r"}
 

@@ -339,7 +339,7 @@ def test_registers_cli_prints_the_henson_seborg_map() -> None:
         check=True,
     ).stdout
     regs = {r["name"]: r for r in json.loads(out)["registers"]}
-    assert set(regs) == {s.name for s in HS_MAP}
+    assert set(regs) == {s.name for s in HS_MAP} | {s.name + "_mirror" for s in HS_MAP if s.table is Table.INPUT}
     assert (regs["base_flow_cmd"]["table"], regs["base_flow_cmd"]["address"], regs["base_flow_cmd"]["type"]) == (
         "holding",
         2,

@@ -3,7 +3,8 @@
 ``RealtimeClock`` sleeps until absolute deadlines on the monotonic clock (no drift); a scan that overruns is
 counted and the missed periods are skipped, never run back to back. ``LockstepClock`` never sleeps: scan time is
 virtual (scans × period), and each scan's output write also advances the emulator by one period through its step
-register, in the same request as the valve commands. The engine takes either as an argument.
+register, in the same request as the valve commands (an FC 23 that also reads back the stepped plant's inputs,
+where the device allows it: ``TagIO.write_read``). The engine takes either as an argument.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The scan engine: read inputs → run the program → write outputs → record → wait for the next deadline.
 
-One engine on either clock (``phplc.engine.clock``): everything but the waiting is the same code. The record of
+One engine on either clock (``phplc.engine.clock``): everything but the waiting is the same code, and in lockstep the
+write of one scan may bring the next scan's inputs (FC 23: one transaction per scan). The record of
 each scan is built by ``phplc.log.scanrecord``; the engine only hands it to the recorder and the listeners.
 """
 
