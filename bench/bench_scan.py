@@ -4,6 +4,7 @@ a naive sleep loop's drift for contrast, and memory growth over a long lockstep 
 from __future__ import annotations
 
 import json
+import math
 import os
 import statistics
 import sys
@@ -40,6 +41,16 @@ def bare_steps(client: ModbusTcpClient, n: int, counter: int) -> float:
     return (time.perf_counter() - t0) / n
 
 
+def bare_fc23_steps(client: ModbusTcpClient, n: int, counter: int) -> float:
+    """The same step as one FC 23: the valve commands and the step written, the inputs' mirror read after it."""
+    t0 = time.perf_counter()
+    for k in range(n):
+        client.readwrite_registers(
+            read_address=100, read_count=14, write_address=0, values=[0x41C8, 0, 0x4248, 0, (counter + k + 1) % 65536]
+        )
+    return (time.perf_counter() - t0) / n
+
+
 def rss_mb() -> float:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
@@ -55,11 +66,12 @@ def lockstep(quick: bool, work: Path, *server: str, memory: bool = True) -> dict
         client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
         assert client.connect()
         n = 300 if quick else 3000
-        bare, full = [], []
+        bare, fc23, full = [], [], []
         for _ in range(3 if quick else 7):  # interleaved, side by side
             counter = engine.clock.counter  # type: ignore[attr-defined]
             bare.append(bare_steps(client, n, counter))
-            engine.clock.counter = (counter + n) % 65536  # type: ignore[attr-defined]
+            fc23.append(bare_fc23_steps(client, n, counter + n))
+            engine.clock.counter = (counter + 2 * n) % 65536  # type: ignore[attr-defined]
             t0 = time.perf_counter()
             for _ in range(n):
                 engine.scan_once()
@@ -75,9 +87,10 @@ def lockstep(quick: bool, work: Path, *server: str, memory: bool = True) -> dict
         result = svc.stop()
         a, b = statistics.median(bare), statistics.median(full)
         out = {
-            "lockstep_bare_us_per_step": a * 1e6,
+            "lockstep_bare_us_per_step": a * 1e6,  # read + write: the two transactions a scan used to take
+            "lockstep_bare_fc23_us_per_step": statistics.median(fc23) * 1e6,  # the one a scan takes now
             "lockstep_scan_us": b * 1e6,
-            "lockstep_overhead_ratio": b / a,
+            "lockstep_overhead_ratio": b / a,  # the scan ÷ the bare two-transaction step (target ≤ 0.6)
             "lockstep_scans_per_s": 1 / b,
             "lockstep_dropped": float(result.dropped),
         }
@@ -91,13 +104,18 @@ def realtime(period: float, duration: float, work: Path) -> dict[str, float]:
     with EmulatorProcess() as emu:
         svc = Service(config(emu.port, work / f"rt{period}", clock="realtime", period_s=period))
         engine = svc.start()
-        t0 = time.monotonic()
+        last_end = [0.0]
+        engine.listeners.append(lambda _rec: last_end.__setitem__(0, time.monotonic()))
+        t0 = time.monotonic()  # just before the clock's start: deadline k is at most t0 + k·period
         svc.run(duration)
-        elapsed = time.monotonic() - t0
+        elapsed = last_end[0] - t0
         stats = engine.stats.summary()
         svc.stop()
-        # Accounting: every period of the wall time the run took is either a scan or a counted missed period.
-        expected = round(elapsed / period)
+        # Accounting: every deadline that had passed when the last scan ended (0, 1, …, floor(elapsed / period):
+        # the first one at t0 counts) was either scanned or counted as a missed period. The old
+        # round(elapsed / period) counted the periods between deadlines (one fewer than the deadlines), which
+        # came out −1; the engine's counts were right.
+        expected = math.floor(elapsed / period) + 1
         counted = stats["scans"] + stats["missed_periods"]
         return {
             "latency_p99_ms": stats["latency_p99_ms"],
