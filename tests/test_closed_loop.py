@@ -191,6 +191,11 @@ def test_failsafe_on_emulator_loss_and_bumpless_return(make_emulator: EmulatorFa
         engine.scan_once()
     assert records[-1]["mode"] == "auto"
     emu.stop()
+    # The first scan after the loss runs on the inputs its predecessor's FC 23 brought (the plant after its step)
+    # and fails its own FC 23; every later one fails its read.
+    assert cfg.devices[0].read_write_multiple
+    engine.scan_once()
+    assert records[-1]["x"]["comm_ok"] and not records[-1]["write_ok"]
     lost_at = len(records)
     for _ in range(20):  # paced at the real period while the emulator is gone
         engine.scan_once()

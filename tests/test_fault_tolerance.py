@@ -44,15 +44,18 @@ def rig_config(
     *,
     timeout_s: float = 0.2,
     stale_scans: dict[str, int] | None = None,
+    read_write_multiple: bool = True,
     **changes: Any,
 ) -> Config:
-    """The shipped emulator config on ``port`` with a short timeout and fast reconnects (bad scans cost little)."""
+    """The shipped emulator config on ``port`` with a short timeout and fast reconnects (bad scans cost little);
+    ``read_write_multiple`` False: separate reads and writes (FC 4 answers, e.g. for a proxy that rewrites them)."""
     base = load_config(EMULATOR_TOML).model_dump(mode="json")
     device = base["devices"][0] | {
         "port": port,
         "timeout_s": timeout_s,
         "reconnect_min_s": 0.05,
         "reconnect_max_s": 0.5,
+        "read_write_multiple": read_write_multiple,
     }
     tags = [t | {"stale_scans": (stale_scans or {}).get(t["name"], t["stale_scans"])} for t in base["tags"]]
     safety = {"comm_loss_scans": COMM_LOSS_SCANS, "recover_scans": RECOVER_SCANS} | changes.pop("safety", {})

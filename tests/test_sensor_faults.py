@@ -130,7 +130,7 @@ def test_infinite_float32_is_not_finite_quality_then_failsafe(
     """±inf cannot come from the emulator (its faults saturate like a transmitter): the proxy writes it in."""
     emu = make_emulator(lockstep=True, seed=22)
     with FaultProxy(emu.port) as proxy:
-        rig = Rig.start(rig_config(proxy.port, tmp_path))
+        rig = Rig.start(rig_config(proxy.port, tmp_path, read_write_multiple=False))  # the proxy rewrites FC 4
         try:
             rig.scan(50)
             proxy.rewrite_float(address, value)
