@@ -41,17 +41,18 @@ def kohlrausch_concentration(cell: ConductivityCellParams, kappa: float) -> floa
         return NAN
     if kappa == 0.0:  # water: Newton's derivative vanishes at s = 0, but the answer is known
         return 0.0
-    if cell.kohlrausch_k == 0.0:
-        return kappa / cell.lambda0
-    s = math.sqrt(kappa / cell.lambda0)  # √c from the dilute limit
+    l0, kk = cell.lambda0, cell.kohlrausch_k  # read once: the loop runs every scan for both cells
+    if kk == 0.0:
+        return kappa / l0
+    s = math.sqrt(kappa / l0)  # √c from the dilute limit
     for _ in range(30):
-        f = s * s * (cell.lambda0 - cell.kohlrausch_k * s) - kappa
-        df = 2.0 * s * cell.lambda0 - 3.0 * cell.kohlrausch_k * s * s
+        f = s * s * (l0 - kk * s) - kappa
+        df = 2.0 * s * l0 - 3.0 * kk * s * s
         if df <= 0.0:
             return NAN
         step = f / df
         s -= step
-        if abs(step) <= 1e-15 * max(s, 1e-300):
+        if abs(step) <= 1e-15 * (s if s >= 1e-300 else 1e-300):
             break
     return s * s
 
@@ -70,13 +71,16 @@ class Feedforward:
     lead cancels the cells' damping (the instrument's figure), and the flows catch up sooner.
     """
 
-    __slots__ = ("_dynamics", "_filtered", "_held", "cfg")
+    __slots__ = ("_dt", "_dynamics", "_filtered", "_held", "_k", "_ks", "cfg")
 
     def __init__(self, cfg: FeedforwardParams) -> None:
         self.cfg = cfg
         self._filtered = [NAN, NAN]  # acid, base: the filtered estimates
         self._held = [NAN, NAN]  # and the held ones the share is computed from (step_threshold > 0)
         self._dynamics = LeadLag(cfg.lead_s, cfg.lag_s)
+        # The filters' gains for the last dt: the scan period rarely changes, so the exp()s are not redone.
+        self._dt = NAN
+        self._k = self._ks = 0.0
 
     @property
     def estimates(self) -> tuple[float, float]:
@@ -84,23 +88,32 @@ class Feedforward:
         used = self._held if self.cfg.step_threshold > 0.0 else self._filtered
         return used[0], used[1]
 
+    def _track(self, i: int, c: float, k: float, ks: float) -> None:
+        """Cell ``i``'s concentration ``c`` into its filtered (and, gated, held) estimate."""
+        f = self._filtered[i]
+        f = self._filtered[i] = c if math.isnan(f) else f + k * (c - f)
+        threshold = self.cfg.step_threshold
+        if threshold > 0.0:
+            h = self._held[i]
+            jump = math.isnan(h) or abs(f - h) > threshold * abs(h)
+            self._held[i] = f if jump else h + ks * (f - h)
+
     def step(self, acid_kappa: float, base_kappa: float, dt: float) -> tuple[float, float, float]:
         """(acid conc, base conc, stoichiometric base share); NaN share if either estimate is unavailable."""
         cfg = self.cfg
-        k = 1.0 - math.exp(-dt / cfg.filter_s)
-        gated = cfg.step_threshold > 0.0
-        ks = 1.0 - math.exp(-dt / cfg.settle_s) if gated else 0.0
-        for i, (cell, kappa) in enumerate(((cfg.acid_cell, acid_kappa), (cfg.base_cell, base_kappa))):
-            c = kohlrausch_concentration(cell, kappa)
-            if not math.isfinite(c):
-                continue
-            f = self._filtered[i]
-            f = self._filtered[i] = c if math.isnan(f) else f + k * (c - f)
-            if gated:
-                h = self._held[i]
-                jump = math.isnan(h) or abs(f - h) > cfg.step_threshold * abs(h)
-                self._held[i] = f if jump else h + ks * (f - h)
-        c1, c2 = self.estimates
+        if dt != self._dt:
+            self._dt = dt
+            self._k = 1.0 - math.exp(-dt / cfg.filter_s)
+            self._ks = 1.0 - math.exp(-dt / cfg.settle_s) if cfg.step_threshold > 0.0 else 0.0
+        k, ks = self._k, self._ks
+        c = kohlrausch_concentration(cfg.acid_cell, acid_kappa)
+        if math.isfinite(c):
+            self._track(0, c, k, ks)
+        c = kohlrausch_concentration(cfg.base_cell, base_kappa)
+        if math.isfinite(c):
+            self._track(1, c, k, ks)
+        used = self._held if cfg.step_threshold > 0.0 else self._filtered
+        c1, c2 = used[0], used[1]
         if not (math.isfinite(c1) and math.isfinite(c2)) or c1 + c2 <= 0.0 or 2.0 * c1 + c2 <= 0.0:
             return c1, c2, NAN
         # H2SO4 is diprotic: stoichiometry F2·C2 = 2·F1·C1 with F1 + F2 fixed.

@@ -69,11 +69,14 @@ class LeadLag:
     T_lead sooner: the valve's own lag cancelled, up to a residual lag T_lag that keeps the meter-free command quiet.
     """
 
-    __slots__ = ("_z", "lag", "lead")
+    __slots__ = ("_a", "_dt", "_ratio", "_z", "lag", "lead")
 
     def __init__(self, lead: float, lag: float) -> None:
         self.lead, self.lag = lead, lag
         self._z = math.nan
+        self._ratio = lead / lag if lag != 0.0 else math.inf  # a zero lag still fails in step, as ever
+        self._dt = math.nan  # exp(−dt/lag) for the last dt, which rarely changes
+        self._a = 0.0
 
     def reset(self, value: float) -> None:
         self._z = value
@@ -83,10 +86,12 @@ class LeadLag:
             return u
         if math.isnan(self._z):
             self._z = u
-        a = math.exp(-dt / self.lag)
-        z = u + (self._z - u) * a
+        if dt != self._dt:
+            self._dt = dt
+            self._a = math.exp(-dt / self.lag)
+        z = u + (self._z - u) * self._a
         self._z = z
-        return z + (self.lead / self.lag) * (u - z)
+        return z + self._ratio * (u - z)
 
 
 @dataclass(frozen=True, slots=True)
