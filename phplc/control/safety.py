@@ -78,7 +78,22 @@ def _valve(x: float, fallback: float) -> float:
 
 
 class Safety:
-    __slots__ = ("_active", "_bad", "_disc", "_good", "_last_cmd", "_manual", "_mode", "_resume", "_sorted", "cfg")
+    __slots__ = (
+        "_active",
+        "_bad",
+        "_disc",
+        "_disc_s",
+        "_good",
+        "_high_clear",
+        "_last_cmd",
+        "_low_clear",
+        "_manual",
+        "_mode",
+        "_resume",
+        "_safe",
+        "_sorted",
+        "cfg",
+    )
 
     def __init__(self, cfg: SafetyParams, initial: tuple[float, float] = (0.0, 0.0)) -> None:
         self.cfg = cfg
@@ -93,6 +108,12 @@ class Safety:
         self._manual = initial
         self._last_cmd = initial
         self._disc = [0.0, 0.0]
+        # Derived once from the (frozen) settings, not every scan.
+        self._safe = (cfg.safe_acid_valve, cfg.safe_base_valve)
+        self._high_clear = cfg.ph_high_alarm - cfg.alarm_deadband
+        self._low_clear = cfg.ph_low_alarm + cfg.alarm_deadband
+        # Tolerance: dt summed over a few hundred scans falls short of the exact time by rounding.
+        self._disc_s = cfg.valve_discrepancy_s * (1.0 - 1e-9)
 
     @property
     def mode(self) -> Mode:
@@ -128,7 +149,7 @@ class Safety:
                     b if op.manual_base_valve is None else _valve(op.manual_base_valve, b),
                 )
 
-        safe = (cfg.safe_acid_valve, cfg.safe_base_valve)
+        safe = self._safe
         if self._mode is not Mode.FAILSAFE and self._bad >= cfg.comm_loss_scans:
             self._resume = self._mode
             self._mode = Mode.FAILSAFE
@@ -161,24 +182,24 @@ class Safety:
             alarms.add("bad_base_flow")
         if not x.recording_ok:
             alarms.add("recording_failed")
-        if ph_ok:
-            self._hysteresis(alarms, "ph_high", x.ph > cfg.ph_high_alarm, x.ph < cfg.ph_high_alarm - cfg.alarm_deadband)
-            self._hysteresis(alarms, "ph_low", x.ph < cfg.ph_low_alarm, x.ph > cfg.ph_low_alarm + cfg.alarm_deadband)
-        elif "ph_high" in self._active or "ph_low" in self._active:
-            alarms |= self._active & {"ph_high", "ph_low"}
-        for i, (name, pos) in enumerate(
-            (
-                ("acid_valve_discrepancy", x.acid_valve_position),
-                ("base_valve_discrepancy", x.base_valve_position),
-            )
-        ):
-            if math.isfinite(pos) and abs(pos - self._last_cmd[i]) > cfg.valve_discrepancy_pct:
-                self._disc[i] += dt
-            else:
-                self._disc[i] = 0.0
-            # Tolerance: dt summed over a few hundred scans falls short of the exact time by rounding.
-            if self._disc[i] >= cfg.valve_discrepancy_s * (1.0 - 1e-9):
-                alarms.add(name)
+        active = self._active
+        ph = x.ph
+        if ph_ok:  # hysteresis: raised beyond the limit, held until back inside it by the deadband
+            if ph > cfg.ph_high_alarm or ("ph_high" in active and not ph < self._high_clear):
+                alarms.add("ph_high")
+            if ph < cfg.ph_low_alarm or ("ph_low" in active and not ph > self._low_clear):
+                alarms.add("ph_low")
+        elif "ph_high" in active or "ph_low" in active:
+            alarms |= active & {"ph_high", "ph_low"}
+        disc, last = self._disc, self._last_cmd
+        pos = x.acid_valve_position
+        disc[0] = disc[0] + dt if math.isfinite(pos) and abs(pos - last[0]) > cfg.valve_discrepancy_pct else 0.0
+        if disc[0] >= self._disc_s:
+            alarms.add("acid_valve_discrepancy")
+        pos = x.base_valve_position
+        disc[1] = disc[1] + dt if math.isfinite(pos) and abs(pos - last[1]) > cfg.valve_discrepancy_pct else 0.0
+        if disc[1] >= self._disc_s:
+            alarms.add("base_valve_discrepancy")
 
         raised: tuple[str, ...] = ()
         cleared: tuple[str, ...] = ()
@@ -188,18 +209,8 @@ class Safety:
             self._active = alarms
             self._sorted = tuple(sorted(alarms))
         self._last_cmd = out
+        # Positional (mode, acid_valve, base_valve, overridden, alarms, raised, cleared, bad_scans, good_scans):
+        # keyword construction costs about 3× more, every scan.
         return SafetyOutput(
-            mode=self._mode,
-            acid_valve=out[0],
-            base_valve=out[1],
-            overridden=overridden,
-            alarms=self._sorted,
-            raised=raised,
-            cleared=cleared,
-            bad_scans=self._bad,
-            good_scans=self._good,
+            self._mode, out[0], out[1], overridden, self._sorted, raised, cleared, self._bad, self._good
         )
-
-    def _hysteresis(self, alarms: set[str], name: str, set_cond: bool, clear_cond: bool) -> None:
-        if set_cond or (name in self._active and not clear_cond):
-            alarms.add(name)

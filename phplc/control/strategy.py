@@ -142,10 +142,11 @@ class Strategy:
         """Whether last scan's flow setpoints are not being met (so the outer loop must not integrate)."""
         if not self._meets_setpoints:
             return False
-        tol = self.hybrid.trim_hold_flow_error
+        h = self.hybrid
+        tol = h.trim_hold_flow_error
         acid_sp, base_sp = self._flow_setpoints(self._share, x.acid_flow)
         base_ok = abs(x.base_flow - base_sp) <= tol * self.base_range
-        return not (base_ok and (self.hybrid.wild_acid or abs(x.acid_flow - acid_sp) <= tol * self.acid_range))
+        return not (base_ok and (h.wild_acid or abs(x.acid_flow - acid_sp) <= tol * self.acid_range))
 
     def _estimate_buffer(self, ox: OuterInputs, x: ProcessInputs, naoh: float, dt: float) -> OuterInputs:
         """Feed the estimator this scan's settled-point data; on a new estimate, re-base the outer loop bumplessly
@@ -234,19 +235,20 @@ class Strategy:
             acid_valve = self.acid_servo.step(acid_valve, x.acid_valve_position)
         if self.base_servo is not None:
             base_valve = self.base_servo.step(base_valve, x.base_valve_position)
+        # Positional: keyword construction of a 14-field dataclass costs about 3× more, every scan.
         return StrategyOutput(
-            acid_valve=self.acid_comp.step(acid_valve, dt),
-            base_valve=self.base_comp.step(base_valve, dt),
-            fuzzy_output=u,
-            base_share=share,
-            feedforward_share=self._ff_share,
-            acid_flow_sp=acid_sp,
-            base_flow_sp=base_sp,
-            acid_pid=inner.acid_pid,
-            base_pid=inner.base_pid,
-            ph_pid=ph_out,
-            acid_conc_est=c1,
-            base_conc_est=c2,
-            holding=holding or inner.holding,
-            co2_per_naoh=self.co2_per_naoh if self.buffer is not None else NAN,
+            self.acid_comp.step(acid_valve, dt),
+            self.base_comp.step(base_valve, dt),
+            u,  # fuzzy_output
+            share,  # base_share
+            self._ff_share,  # feedforward_share
+            acid_sp,
+            base_sp,
+            inner.acid_pid,
+            inner.base_pid,
+            ph_out,
+            c1,  # acid_conc_est
+            c2,  # base_conc_est
+            holding or inner.holding,
+            self.co2_per_naoh if self.buffer is not None else NAN,
         )

@@ -55,6 +55,7 @@ class Controller:
             self.setpoint.set_override(x.setpoint_override, x.t)
         sp = self.setpoint.step(x.t, x.dt)
         ph, acid_flow, base_flow = _usable(x.ph), _usable(x.acid_flow), _usable(x.base_flow)
+        acid_position, base_position = _usable(x.acid_valve_position), _usable(x.base_valve_position)
         st = self.strategy.step(
             ProcessInputs(
                 ph,
@@ -62,8 +63,8 @@ class Controller:
                 base_flow,
                 _usable(x.acid_conductivity),
                 _usable(x.base_conductivity),
-                _usable(x.acid_valve_position),
-                _usable(x.base_valve_position),
+                acid_position,
+                base_position,
             ),
             sp.value,
             x.dt,
@@ -71,14 +72,14 @@ class Controller:
         )
         sf = self.safety.step(
             SafetyInputs(
-                comm_ok=x.comm_ok,
-                ph=ph,
-                acid_flow_ok=not math.isnan(acid_flow),
-                base_flow_ok=not math.isnan(base_flow),
-                acid_valve_position=_usable(x.acid_valve_position),
-                base_valve_position=_usable(x.base_valve_position),
-                uses_flows=self.strategy.uses_flow_meters,
-                recording_ok=x.recording_ok,
+                x.comm_ok,
+                ph,
+                acid_flow == acid_flow,  # not NaN
+                base_flow == base_flow,
+                acid_position,
+                base_position,
+                self.strategy.uses_flow_meters,
+                x.recording_ok,
             ),
             (st.acid_valve, st.base_valve),
             x.dt,
