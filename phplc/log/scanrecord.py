@@ -9,15 +9,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from operator import attrgetter
 from typing import Any, Protocol
 
 from ..control.safety import Mode, OperatorRequest, SafetyOutput
 from ..control.setpoint import SetpointOutput
 from ..control.signals import INPUT_ROLES, ControllerInputs
 from ..control.strategy import StrategyOutput
-from ..io.tags import TagValue
+from ..io.tags import Quality, TagValue
 
 NAN = math.nan
+_isfinite = math.isfinite
+#: The input roles' values of a ``ControllerInputs``, as a tuple in ``INPUT_ROLES`` order (one C call a scan).
+_input_values = attrgetter(*INPUT_ROLES)
+# An enum member's ``.value`` goes through a Python-level descriptor; a dict keyed by the (str) member does not.
+_MODE_VALUE: dict[Mode, str] = {m: m.value for m in Mode}
+_QUALITY_VALUE: dict[Quality, str] = {q: q.value for q in Quality}
 
 
 class ScanTick(Protocol):
@@ -41,36 +48,70 @@ class ProgramOutputs(Protocol):
 
 
 def _num(x: float) -> float | None:
-    return x if math.isfinite(x) else None
+    return x if _isfinite(x) else None
 
 
 def _pid(out: Any) -> dict[str, float | None] | None:
-    return None if out is None else {"p": _num(out.p), "i": _num(out.i), "d": _num(out.d), "out": _num(out.output)}
+    if out is None:
+        return None
+    p, i, d, o = out.p, out.i, out.d, out.output
+    return {
+        "p": p if _isfinite(p) else None,
+        "i": i if _isfinite(i) else None,
+        "d": d if _isfinite(d) else None,
+        "out": o if _isfinite(o) else None,
+    }
 
 
 def output_fields(y: ProgramOutputs) -> dict[str, Any]:
     """Everything the program computed in one scan, as recorded; ``replay --verify`` recomputes and compares it."""
     st, sf, sp = y.strategy, y.safety, y.setpoint
+    isfinite = _isfinite  # the finite-or-None conversions are written out: a call each costs more than the test
+    fuzzy, ff, acid_sp, base_sp = st.fuzzy_output, st.feedforward_share, st.acid_flow_sp, st.base_flow_sp
+    c1, c2, co2 = st.acid_conc_est, st.base_conc_est, st.co2_per_naoh
     return {
         "sp": sp.value,
         "sp_target": sp.target,
-        "fuzzy": _num(st.fuzzy_output),
+        "fuzzy": fuzzy if isfinite(fuzzy) else None,
         "share": st.base_share,
-        "ff_share": _num(st.feedforward_share),
-        "acid_sp": _num(st.acid_flow_sp),
-        "base_sp": _num(st.base_flow_sp),
+        "ff_share": ff if isfinite(ff) else None,
+        "acid_sp": acid_sp if isfinite(acid_sp) else None,
+        "base_sp": base_sp if isfinite(base_sp) else None,
         "acid_pid": _pid(st.acid_pid),
         "base_pid": _pid(st.base_pid),
         "ph_pid": _pid(st.ph_pid),
-        "conc": {"acid": _num(st.acid_conc_est), "base": _num(st.base_conc_est)},
+        "conc": {"acid": c1 if isfinite(c1) else None, "base": c2 if isfinite(c2) else None},
         "holding": st.holding,
-        "co2_per_naoh": _num(st.co2_per_naoh),
+        "co2_per_naoh": co2 if isfinite(co2) else None,
         "acid_valve": sf.acid_valve,
         "base_valve": sf.base_valve,
-        "mode": sf.mode.value,
+        "mode": _MODE_VALUE[sf.mode],
         "overridden": sf.overridden,
         "alarms": list(sf.alarms),
     }
+
+
+def _inputs_field(x: ControllerInputs) -> dict[str, Any]:
+    """The ``x`` part: the input roles (finite or None), then the scan's flags and requests."""
+    vals = _input_values(x)
+    total = sum(vals)
+    if total - total == 0.0:  # the sum is finite only if every value is: then none needs converting
+        out: dict[str, Any] = dict(zip(INPUT_ROLES, vals, strict=True))
+    else:
+        out = {role: v if _isfinite(v) else None for role, v in zip(INPUT_ROLES, vals, strict=True)}
+    op = x.operator
+    out["comm_ok"] = x.comm_ok
+    out["sp_override"] = x.setpoint_override
+    out["op"] = (
+        None
+        if op is None
+        else {
+            "mode": None if op.mode is None else op.mode.value,
+            "acid_valve": op.manual_acid_valve,
+            "base_valve": op.manual_base_valve,
+        }
+    )
+    return out
 
 
 def scan_record(
@@ -91,8 +132,13 @@ def scan_record(
     ``band`` ({"lo", "hi"}: the pH alarm limits) is constant, and recorded every scan only so that Foxglove's
     Plot draws it beside the pH; replay ignores it.
     """
-    op = x.operator
-    return {
+    tags: dict[str, Any] = {}
+    for role, tag in bindings.items():
+        tv = values.get(tag)
+        if tv is not None:
+            v = tv.value
+            tags[role] = {"v": v if _isfinite(v) else None, "q": _QUALITY_VALUE[tv.quality], "raw": list(tv.raw)}
+    rec = {
         "scan": tick.index,
         "t": x.t,
         "dt": x.dt,
@@ -100,27 +146,13 @@ def scan_record(
         "exec_ms": exec_s * 1000.0,
         "missed": tick.missed,
         "overruns": overruns,
-        "x": {
-            **{role: _num(getattr(x, role)) for role in INPUT_ROLES},
-            "comm_ok": x.comm_ok,
-            "sp_override": x.setpoint_override,
-            "op": None
-            if op is None
-            else {
-                "mode": None if op.mode is None else op.mode.value,
-                "acid_valve": op.manual_acid_valve,
-                "base_valve": op.manual_base_valve,
-            },
-        },
-        "tags": {
-            role: {"v": _num(values[tag].value), "q": values[tag].quality.value, "raw": list(values[tag].raw)}
-            for role, tag in bindings.items()
-            if tag in values
-        },
-        **output_fields(y),
-        "write_ok": write_ok,
-        "band": band,
+        "x": _inputs_field(x),
+        "tags": tags,
     }
+    rec.update(output_fields(y))
+    rec["write_ok"] = write_ok
+    rec["band"] = band
+    return rec
 
 
 _PID_KEYS = ("p", "i", "d", "out")
