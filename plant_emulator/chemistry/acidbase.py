@@ -119,6 +119,10 @@ class AcidBase:
     _cum: tuple[tuple[float, ...], ...] = field(init=False, repr=False, compare=False)
     _shift: tuple[float, ...] = field(init=False, repr=False, compare=False)
     _lnk: dict[tuple[float, ...], tuple[float, ...]] = field(init=False, repr=False, compare=False)
+    # Per configuration, not per solve: the names (for messages), √Kw and ½·ln Kw of the bracket.
+    _names: tuple[str, ...] = field(init=False, repr=False, compare=False)
+    _sk: float = field(init=False, repr=False, compare=False)
+    _half_ln_kw: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not (1e-20 <= self.kw <= 1e-8):
@@ -129,10 +133,13 @@ class AcidBase:
         object.__setattr__(self, "_cum", tuple(tuple(s.ka) for s in self.systems))
         object.__setattr__(self, "_shift", tuple(float(s.charge) for s in self.systems))
         object.__setattr__(self, "_lnk", {s.ka: tuple(math.log(k) for k in s.ka) for s in self.systems})
+        object.__setattr__(self, "_names", tuple(names))
+        object.__setattr__(self, "_sk", math.sqrt(self.kw))
+        object.__setattr__(self, "_half_ln_kw", 0.5 * math.log(self.kw))
 
     @property
     def names(self) -> tuple[str, ...]:
-        return tuple(s.name for s in self.systems)
+        return self._names
 
     @property
     def size(self) -> int:
@@ -154,8 +161,10 @@ class AcidBase:
         wa = state[0]
         if not (-MAX_CONCENTRATION_MOL_L <= wa <= MAX_CONCENTRATION_MOL_L):
             raise ValueError(f"wa must be finite, within ±{MAX_CONCENTRATION_MOL_L:g} mol/L, got {wa!r}")
-        for name, c in zip(self.names, state[1:], strict=True):
+        for i in range(1, len(state)):  # every solve passes here: the name is looked up only for the message
+            c = state[i]
             if not (0.0 <= c <= MAX_CONCENTRATION_MOL_L):
+                name = self._names[i - 1]
                 raise ValueError(f"total {name} must be within 0..{MAX_CONCENTRATION_MOL_L:g} mol/L, got {c!r}")
 
     def log_h(self, state: Sequence[float], x0: float | None = None) -> float:
@@ -185,14 +194,19 @@ class AcidBase:
         wa_eff = state[0]
         top = 0.0
         active: list[tuple[float, tuple[float, ...]]] = []
+        # The Newton loop's view of the same systems, in the same order (the sums must add up alike): the
+        # diprotic ones' constants unpacked once per solve, not read from the tuple every iteration.
+        terms: list[tuple[float, tuple[float, ...], float, float, bool]] = []
         for c, z, ks in zip(state[1:], self._shift, self._cum, strict=True):
             if c > 0.0:
                 wa_eff -= c * z  # a system's charge offset is strong-ion charge in all but name
                 top += c * len(ks)
                 active.append((c, ks))
+                two = len(ks) == 2
+                terms.append((c, ks, ks[0], ks[1] if two else 0.0, two))
         # Bracket: all systems protonated (n̄ = 0) and all fully dissociated (n̄ = n): h − Kw/h = wa_eff (+ top).
-        sk = math.sqrt(kw)
-        half_ln_kw = 0.5 * math.log(kw)
+        sk = self._sk
+        half_ln_kw = self._half_ln_kw
         lo = half_ln_kw + math.asinh(0.5 * wa_eff / sk)
         hi = half_ln_kw + math.asinh(0.5 * (wa_eff + top) / sk)
         if x0 is None or not lo < x0 < hi:
@@ -212,14 +226,15 @@ class AcidBase:
             neg = w
             dpos = h
             dneg = w
-            for c, ks in active:
-                if len(ks) == 2:  # the common case (sulfate, carbonate), unrolled: ~2x faster
-                    t1 = ks[0] * r
-                    t2 = t1 * ks[1] * r
+            for c, ks, k1, k2, two in terms:
+                if two:  # the common case (sulfate, carbonate), unrolled: ~2x faster
+                    t1 = k1 * r
+                    t2 = t1 * k2 * r
                     cs = c / (1.0 + t1 + t2)
-                    nbar = (t1 + 2.0 * t2) * cs / c
+                    given = t1 + 2.0 * t2
+                    nbar = given * cs / c
                     if nbar < 0.5:
-                        neg += cs * (t1 + 2.0 * t2)
+                        neg += cs * given
                         dneg += cs * (t1 * (1.0 - nbar) + 2.0 * t2 * (2.0 - nbar))
                     elif nbar < 1.5:
                         strong += c
@@ -289,8 +304,8 @@ class AcidBase:
         (Henderson–Hasselbalch: n̄ = m + 1/(1 + h/K)) and solved with the rest held, which lands a buffered
         plant's root within a few per cent in h. Only a starting point: any value is safe for the Newton loop.
         """
-        sk = math.sqrt(self.kw)
-        half_ln_kw = 0.5 * math.log(self.kw)
+        sk = self._sk
+        half_ln_kw = self._half_ln_kw
         x = half_ln_kw
         lnks = [self._lnk[ks] for _, ks in active]
         counts = [0] * len(active)

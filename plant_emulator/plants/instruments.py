@@ -19,7 +19,7 @@ recovers the concentration the emulator uses.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Final, Literal
 
 __all__ = [
@@ -158,6 +158,13 @@ class TransmitterRange:
 
     low: float
     high: float
+    # The saturation limits, fixed by the range: computed once, since every reading is clamped to them.
+    _sat_low: float = field(init=False, repr=False, compare=False)
+    _sat_high: float = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_sat_low", self.low - 0.0125 * self.span)
+        object.__setattr__(self, "_sat_high", self.high + 0.03125 * self.span)
 
     @property
     def span(self) -> float:
@@ -176,8 +183,8 @@ class TransmitterRange:
         return self.low - 0.25 * self.span
 
     def clamp(self, value: float) -> float:
-        lo = self.saturation_low
-        hi = self.saturation_high
+        lo = self._sat_low
+        hi = self._sat_high
         return lo if value < lo else hi if value > hi else value
 
     def percent(self, value: float) -> float:

@@ -197,6 +197,9 @@ class Plant:
         self._cond_h = -1.0
         self._cond_dec = (1.0, 1.0)
         self._cond_lag = [self._kappa(0, self._c1), self._kappa(1, self._c2)]
+        # (C1, C2, κ1, κ2): the feeds' conductivities for the feed strengths they were last computed for (these
+        # change only on a feed event, the conductivity lags step every sub-step).
+        self._kappas = (self._c1, self._c2, self._cond_lag[0], self._cond_lag[1])
         self._ranges: tuple[TransmitterRange, ...] = (
             TransmitterRange(pm.range_low_ph, pm.range_high_ph),
             self._acid.ft_range,
@@ -393,8 +396,11 @@ class Plant:
             feed1, feed2 = self._feed_state
             state = mix_state(state, q1, q2, feed1, feed2, volume, h)
             lag = self._cond_lag
-            k1 = self._kappa(0, c1)
-            k2 = self._kappa(1, c2)
+            kc1, kc2, k1, k2 = self._kappas
+            if c1 != kc1 or c2 != kc2:
+                k1 = self._kappa(0, c1)
+                k2 = self._kappa(1, c2)
+                self._kappas = (c1, c2, k1, k2)
             lag[0] = k1 + (lag[0] - k1) * cd0
             lag[1] = k2 + (lag[1] - k2) * cd1
             since_ph += 1
