@@ -75,7 +75,9 @@ def test_scrape_while_a_lockstep_run_scans(make_emulator: EmulatorFactory, tmp_p
     assert value(samples, "phplc_alarm_active", alarm="failsafe") == 0
     assert value(samples, "phplc_scan_time_seconds") == pytest.approx(59.9)
     assert value(samples, "phplc_modbus_link_up", device="emulator") == 1
-    assert value(samples, "phplc_modbus_requests_total", device="emulator") >= 1200  # a read and a write per scan
+    # one FC 23 per scan (write, step, read), not a read and a write: 600 scans, the first one's read and the
+    # set-up's few writes
+    assert 601 <= value(samples, "phplc_modbus_requests_total", device="emulator") < 620
     assert value(samples, "phplc_modbus_request_failures_total", device="emulator") == 0
     info = [k for k in samples if k[0] == "phplc_info"]
     assert len(info) == 1 and ("plant", "pilot") in info[0][1]
