@@ -13,7 +13,10 @@ S·cm²/mol). H2SO4 is treated, to first order, as fully dissociated into 2 H+ +
 with A = 60.20, B = 0.229 for water at 25 °C; for H2SO4 applied per equivalent). The approximation ignores
 HSO4⁻ association (K2 = 1.2e-2), which lowers real sulfuric acid's conductivity markedly at 0.05 M, so the
 model reads high; the meter and its inverse use the same model, so a feedforward built on the inverse still
-recovers the concentration the emulator uses.
+recovers the concentration the emulator uses. This calibrated law serves feeds of H2SO4 or NaOH (the shipped
+plants); any other recipe's meter reads the ion model of ``plant_emulator.chemistry.conductivity`` (Kohlrausch's
+independent migration over the feed's speciation), which gives the same readings as this law under its
+assumptions (fully dissociated H2SO4, pure NaOH) to 0.3 %.
 """
 
 from __future__ import annotations

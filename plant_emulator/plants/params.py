@@ -20,7 +20,6 @@ from ..chemistry import acidbase, chemistry, reagents
 from ..chemistry.titration import TitrationStreams, share_at_ph
 from ..errors import ConfigError, read_toml
 from .characteristic import inverse_valve_characteristic
-from .instruments import LIMITING_MOLAR_CONDUCTIVITY
 
 __all__ = [
     "EMULATOR_SECTIONS",
@@ -251,11 +250,6 @@ class LineParams(_Params):
     def _known_reagents(self) -> Self:
         problems = reagents.check_recipe({self.reagent: self.feed_concentration_mol_l})
         problems += [f"impurities.{p}" for p in reagents.check_recipe(self.impurities)]
-        if self.reagent not in LIMITING_MOLAR_CONDUCTIVITY:
-            problems.append(
-                f"reagent: {self.reagent!r} has no conductivity model (the feed-tank meters know "
-                f"{', '.join(LIMITING_MOLAR_CONDUCTIVITY)})"
-            )
         if problems:
             raise ValueError("; ".join(problems))
         return self

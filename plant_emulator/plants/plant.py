@@ -33,6 +33,7 @@ from typing import Final, Literal
 import numpy as np
 
 from ..chemistry.acidbase import AcidBase
+from ..chemistry.conductivity import recipe_conductivity_mscm
 from .faults import (
     LINES,
     SENSORS,
@@ -190,7 +191,11 @@ class Plant:
         self._ph_sd = pm.noise_sd_ph
         self._electrode = self._true_ph
         am, bm = params.acid_conductivity_meter, params.base_conductivity_meter
-        self._cond_l0 = (LIMITING_MOLAR_CONDUCTIVITY["h2so4"], LIMITING_MOLAR_CONDUCTIVITY["naoh"])
+        # A feed of H2SO4 or NaOH keeps the calibrated single-electrolyte law (instruments.conductivity_mscm, its
+        # kohlrausch_k from the file: what the shipped plants and the controller's feedforward are built on);
+        # any other recipe reads the ion model (chemistry.conductivity), kohlrausch_k unused. l0 = 0 marks it.
+        calibrated: dict[str, float] = {str(k): v for k, v in LIMITING_MOLAR_CONDUCTIVITY.items()}
+        self._cond_l0 = (calibrated.get(params.acid_line.reagent, 0.0), calibrated.get(params.base_line.reagent, 0.0))
         self._cond_k = (am.kohlrausch_k, bm.kohlrausch_k)
         self._cond_tau = (am.tau_s, bm.tau_s)
         self._cond_sd = (am.noise_sd_mscm, bm.noise_sd_mscm)
@@ -225,7 +230,11 @@ class Plant:
 
     # -- helpers ---------------------------------------------------------------------------------------------
     def _kappa(self, i: int, c: float) -> float:
-        return c * (self._cond_l0[i] - self._cond_k[i] * math.sqrt(c))
+        """The feed tank's true conductivity (mS/cm) at ``c`` mol/L of line ``i``'s reagent."""
+        l0 = self._cond_l0[i]
+        if l0 > 0.0:
+            return c * (l0 - self._cond_k[i] * math.sqrt(c))
+        return recipe_conductivity_mscm(self._params.line("acid" if i == 0 else "base").recipe(c), self._chem)
 
     def _line(self, line: str) -> FeedLine:
         return self._lines[self._line_name(line)]
