@@ -149,9 +149,42 @@ def cmd_relay_test(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_lab_titrate(args: argparse.Namespace) -> int:
+    from .tools import titrate
+
+    names = args.plant or ["pilot"]
+    if len(names) != 1:
+        print("titrate --lab: one --plant at a time", file=sys.stderr)
+        return 2
+    plant = _load(argparse.Namespace(plant=names[0])).plant
+    try:
+        result, comments = titrate.run_lab(
+            plant,
+            sample_ml=args.sample_ml,
+            to_ph=args.to_ph,
+            max_dph=args.max_dph,
+            min_increment_ml=args.min_increment_ml,
+            max_increment_ml=args.max_increment_ml,
+            max_base_ml=args.max_base_ml,
+            noise_sd_ph=args.noise_ph,
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        print(f"titrate --lab: {exc}", file=sys.stderr)
+        return 2
+    text = titrate.lab_csv(Path(names[0]).stem, result, comments)
+    if args.out:
+        Path(args.out).write_text(text, encoding="utf-8")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def cmd_titrate(args: argparse.Namespace) -> int:
     from .tools import titrate
 
+    if args.lab:
+        return cmd_lab_titrate(args)
     names = args.plant or ["pilot"]
     results = []
     for name in names:
@@ -225,8 +258,18 @@ def build_parser() -> argparse.ArgumentParser:
     titr.add_argument(
         "--plant", action="append", metavar="NAME|FILE", help="a plant (repeat to compare; default: pilot)"
     )
-    titr.add_argument("--out", help="write titration.json, titration.png and fig5.png here")
+    titr.add_argument("--out", help="write titration.json, titration.png and fig5.png here (--lab: the CSV file)")
     titr.add_argument("--json", action="store_true", help="JSON on stdout instead of a table")
+    lab = titr.add_argument_group("--lab", "the lab titration an autotitrator records, as CSV base_ml,ph")
+    lab.add_argument("--lab", action="store_true", help="a sample of the acid feed titrated with the base feed")
+    lab.add_argument("--sample-ml", type=float, default=100.0, help="sample volume, ml (default 100)")
+    lab.add_argument("--to-ph", type=float, help="final pH (default: 0.5 below the base feed's own pH)")
+    lab.add_argument("--max-dph", type=float, default=0.1, help="largest pH step per addition (default 0.1)")
+    lab.add_argument("--min-increment-ml", type=float, default=0.01, help="smallest addition, ml (default 0.01)")
+    lab.add_argument("--max-increment-ml", type=float, default=1.0, help="largest addition, ml (default 1)")
+    lab.add_argument("--max-base-ml", type=float, help="stop after this much base, ml (default 20 samples)")
+    lab.add_argument("--noise-ph", type=float, default=0.0, help="reading noise sd, pH (default 0: exact)")
+    lab.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     titr.set_defaults(func=cmd_titrate)
     return parser
 

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from ..chemistry.labtitration import LabTitration, lab_titration
 from ..chemistry.titration import (
     FIG5_REGIONS,
     TitrationStreams,
@@ -29,14 +30,18 @@ from ..chemistry.titration import (
 from ..plants.henson_seborg import HensonSeborgParams
 from ..plants.params import PlantParams
 from ..plants.plant import Plant
+from ..resources import package_version
 
 __all__ = [
     "FIG5_BASE_VALVE_PCT",
     "FIG5_CO2_GRID",
     "Fig5Run",
     "fig5_carbonate",
+    "lab_csv",
+    "lab_feeds",
     "pilot_streams",
     "run_fig5",
+    "run_lab",
     "streams_for",
     "titration_report",
     "with_base_co2",
@@ -247,3 +252,75 @@ def format_table(rep: dict[str, Any]) -> str:
 
 def dumps(reports: list[dict[str, Any]]) -> str:
     return json.dumps(reports if len(reports) > 1 else reports[0], indent=2)
+
+
+def _recipe_text(recipe: dict[str, float]) -> str:
+    return ", ".join(f"{name} {c:.6g} mol/L" for name, c in recipe.items())
+
+
+def lab_feeds(params: PlantParams | HensonSeborgParams) -> tuple[TitrationStreams, str, str, list[str]]:
+    """What a lab titration of the plant mixes: the streams, what the sample and the titrant are, and notes.
+
+    The pilot: its acid feed's recipe against its base feed's, at the strengths of the plant file. Henson–Seborg
+    has no acid and base feed tanks, only streams: its acid stream q1 is the sample, its base stream q3 the
+    titrant, and its buffer stream q2 is left out (it is a process stream the plant mixes in, not in the acid).
+    """
+    if isinstance(params, PlantParams):
+        acid, base = params.acid_line.recipe(), params.base_line.recipe()
+        return pilot_streams(params), f"the acid feed, {_recipe_text(acid)}", f"the base feed, {_recipe_text(base)}", []
+    a, c = params.acid, params.base
+    streams = TitrationStreams(params.acidbase(), (a.wa_mol_l, a.wb_mol_l), (c.wa_mol_l, c.wb_mol_l))
+    return (
+        streams,
+        f"the acid stream q1 (Wa {a.wa_mol_l:.6g}, Wb {a.wb_mol_l:.6g} mol/L: HNO3)",
+        f"the base stream q3 (Wa {c.wa_mol_l:.6g}, Wb {c.wb_mol_l:.6g} mol/L: NaOH with a trace of NaHCO3)",
+        [
+            "Henson-Seborg has streams, not feed tanks: the acid feed is taken as its acid stream q1, the base "
+            "as its base stream q3; the buffer stream q2 (NaHCO3) is left out of the sample (a process stream)"
+        ],
+    )
+
+
+def run_lab(
+    params: PlantParams | HensonSeborgParams,
+    *,
+    sample_ml: float = 100.0,
+    to_ph: float | None = None,
+    max_dph: float = 0.1,
+    min_increment_ml: float = 0.01,
+    max_increment_ml: float = 1.0,
+    max_base_ml: float | None = None,
+    noise_sd_ph: float = 0.0,
+    seed: int = 0,
+) -> tuple[LabTitration, list[str]]:
+    """The plant's lab titration (default end: 0.5 below the base's own pH, which the mix only approaches)."""
+    streams, sample, titrant, notes = lab_feeds(params)
+    comments = [f"sample: {sample_ml:g} ml of {sample}", f"titrant: {titrant}", *notes]
+    end = streams.chemistry.ph(streams.base) - 0.5 if to_ph is None else to_ph
+    result = lab_titration(
+        streams,
+        sample_ml=sample_ml,
+        end_ph=end,
+        max_dph=max_dph,
+        min_increment_ml=min_increment_ml,
+        max_increment_ml=max_increment_ml,
+        max_base_ml=max_base_ml,
+        noise_sd_ph=noise_sd_ph,
+        seed=seed,
+    )
+    noise = f"reading noise sd {noise_sd_ph:g} pH, seed {seed}" if noise_sd_ph > 0.0 else "exact (no reading noise)"
+    comments += [
+        f"dosing: pH step <= {max_dph:g} per addition, increments {min_increment_ml:g}..{max_increment_ml:g} ml "
+        f"on a 0.0001 ml grid; end at pH {end:.4g} or {result.max_base_ml:g} ml of base",
+        f"pH: the mixture's equilibrium pH (plant_emulator.chemistry.acidbase), 25 C, {noise}",
+    ]
+    return result, comments
+
+
+def lab_csv(plant: str, result: LabTitration, comments: list[str]) -> str:
+    """The titration as CSV, ``base_ml,ph`` after ``#`` comment lines; date-free, so the same inputs give the
+    same file byte for byte."""
+    head = [f"plant-emulator {package_version()} titrate --lab: plant {plant}", *comments]
+    lines = [f"# {c}" for c in head] + ["base_ml,ph"]
+    lines += [f"{v:.4f},{ph:.4f}" for v, ph in zip(result.base_ml, result.ph, strict=True)]
+    return "\n".join(lines) + "\n"
