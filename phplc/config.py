@@ -331,6 +331,7 @@ class Config(Model):
                 v = getattr(sp.square, key)
                 if not sp.min <= v <= sp.max:
                     problems.append(f"setpoint.square.{key}: {v} outside setpoint limits {sp.min}–{sp.max}")
+        problems += self.strategy.characterizer.setpoint_problems(sp.min, sp.max)
         if problems:
             raise ValueError("; ".join(problems))
         return self
@@ -348,6 +349,7 @@ class Config(Model):
             valves=self.valves.to_params(),
             model=st.model.to_params(),
             buffer=st.buffer_estimation.to_params(),
+            curve=st.characterizer.to_params(),
         )
 
     def tag(self, name: str) -> Tag:
@@ -392,8 +394,8 @@ def _format(exc: ValidationError) -> list[str]:
         msg = str(err["msg"]).removeprefix("Value error, ")
         if not path:  # model-level cross checks: one line per problem, each carrying its own path
             out += [m.strip() for m in msg.split("; ")]
-        else:
-            out.append(f"{path}: {msg}")
+        else:  # a section's problems, one a line; a line starting with "." names a key below the section
+            out += [f"{path}{m}" if m.startswith(".") else f"{path}: {m}" for m in msg.split("\n")]
     return out
 
 
@@ -409,13 +411,15 @@ def merge_patch(into: dict[str, Any], patch: Mapping[str, Any]) -> dict[str, Any
     return into
 
 
-def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
+def parse_config(data: dict[str, Any], source: str = "<config>", config_dir: Path | None = None) -> Config:
+    """``config_dir``: where the config's relative file names (the titration curve) are (None: the working
+    directory)."""
     try:
-        return Config.model_validate(data)
+        return Config.model_validate(data, context={"config_dir": config_dir})
     except ValidationError as exc:
         raise ConfigError(source, _format(exc)) from exc
 
 
 def load_config(path: Path | str) -> Config:
     path = Path(path)
-    return parse_config(read_toml(path), str(path))
+    return parse_config(read_toml(path), str(path), path.parent)

@@ -1,5 +1,6 @@
 """The strategy's sections of phplc's config file: ``[strategy]`` (the kind, and its ``hybrid``, ``ph_pid``,
-``feedforward``, ``model`` and ``buffer_estimation`` tables), ``[fuzzy]``, ``[flow_loops]`` and ``[valves]``.
+``feedforward``, ``model``, ``buffer_estimation`` and ``characterizer`` tables),
+``[fuzzy]``, ``[flow_loops]`` and ``[valves]``.
 
 Every block the strategy wires, each section with its keys, defaults, bounds and cross-checks, and the parameter
 object it builds for its block (``to_params``). ``phplc.config.Config`` holds them beside the controller's own
@@ -9,12 +10,16 @@ every section of both modules.
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+import math
+from itertools import pairwise
+from pathlib import Path
+from typing import Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
 from .control.backlash import ValveCompensationParams, ValvesParams
 from .control.buffer import BufferEstimationParams
+from .control.curve import TitrationCurve, titration_curve
 from .control.feedforward import ConductivityCellParams, FeedforwardParams
 from .control.fuzzy import (
     PAPER_INPUT,
@@ -453,6 +458,139 @@ class BufferEstimationConfig(Model):
         return self
 
 
+MIN_CURVE_POINTS = 10
+"""Fewer lab points cannot place the jump and both flanks of a pH curve (the interpolation is only as good)."""
+
+CURVE_HEADER = ("base_ml", "ph")
+
+
+def read_titration_csv(path: Path) -> tuple[list[tuple[float, float]], list[str]]:
+    """A lab titration CSV's (base_ml, pH) points and its problems, each ``FILE:LINE: reason``.
+
+    The format: lines starting with ``#`` (and blank ones) are comments, then the header ``base_ml,ph``, then one
+    point a line. base_ml must rise strictly (one addition after another) and so must the pH: a repeated reading is
+    a flat stretch with no unique share for the controller to invert to (average the readings, or drop one).
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        return [], [f"{path}: cannot read: {exc.strerror or exc}"]
+    points: list[tuple[float, float]] = []
+    problems: list[str] = []
+    header = False
+    last = (math.nan, math.nan, 0)  # the last good point's base_ml, pH and line
+    for no, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = [f.strip() for f in line.split(",")]
+        where = f"{path}:{no}"
+        if not header:
+            header = True
+            if tuple(f.lower() for f in fields) != CURVE_HEADER:
+                problems.append(f"{where}: the header must be 'base_ml,ph', got {line!r}")
+            continue
+        if len(fields) != 2:
+            problems.append(f"{where}: need two numbers base_ml,ph, got {line!r}")
+            continue
+        try:
+            ml, ph = float(fields[0]), float(fields[1])
+        except ValueError:
+            problems.append(f"{where}: not a number in {line!r}")
+            continue
+        if not (math.isfinite(ml) and ml >= 0.0):
+            problems.append(f"{where}: base_ml must be a finite volume >= 0, got {fields[0]}")
+            continue
+        if not (math.isfinite(ph) and 0.0 <= ph <= 14.0):
+            problems.append(f"{where}: pH must be within 0–14, got {fields[1]}")
+            continue
+        if points and ml <= last[0]:
+            problems.append(f"{where}: base_ml {ml:g} does not rise above {last[0]:g} of line {last[2]}")
+        elif points and ph <= last[1]:
+            problems.append(
+                f"{where}: pH {ph:g} does not rise above {last[1]:g} of line {last[2]} (pH must rise strictly with "
+                "base_ml: a flat stretch has no unique share)"
+            )
+        else:
+            points.append((ml, ph))
+            last = (ml, ph, no)
+    if not header:
+        problems.append(f"{path}: no header 'base_ml,ph' and no points")
+    elif not problems and len(points) < MIN_CURVE_POINTS:
+        problems.append(f"{path}: {len(points)} points; a curve needs at least {MIN_CURVE_POINTS}")
+    return points, problems
+
+
+class CharacterizerConfig(Model):
+    """The characterizer from a lab titration curve (phplc/control/curve.py) in place of the sulfate–carbonate
+    formula (docs/strategy.md, "The characterizer from a lab curve"); without ``titration``, the formula."""
+
+    titration: str | None = Field(
+        None,
+        description="CSV of the lab titration (header base_ml,ph; # comments), relative to the config file's "
+        "directory: a sample of the effluent (the acid feed) titrated with the plant's base reagent",
+    )
+    sample_ml: float | None = Field(None, gt=0, description="the sample's volume the curve was taken on, ml")
+    points: list[tuple[float, float]] | None = Field(
+        None,
+        description="the curve's (base_ml, pH) points as read from titration (filled on loading, so a recorded "
+        "config carries its curve and re-runs without the file)",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _read(cls, data: Any, info: ValidationInfo) -> Any:
+        """Read the file into ``points`` (unless a recorded config already carries them)."""
+        if not isinstance(data, dict) or data.get("titration") is None or data.get("points") is not None:
+            return data
+        if not isinstance(data["titration"], str):
+            return data  # the field's own type error
+        base = (info.context or {}).get("config_dir")
+        path = Path(data["titration"])
+        if base is not None and not path.is_absolute():
+            path = Path(base) / path
+        points, problems = read_titration_csv(path)
+        if problems:
+            raise ValueError("\n".join(f".titration: {p}" for p in problems))
+        return {**data, "points": points}
+
+    @model_validator(mode="after")
+    def _valid(self) -> CharacterizerConfig:
+        if self.titration is None and self.points is None:
+            return self
+        problems = []
+        if self.sample_ml is None:
+            problems.append(".sample_ml: required with a titration curve (the sample volume it was taken on, ml)")
+        pts = self.points or []
+        if len(pts) < MIN_CURVE_POINTS:
+            problems.append(f".points: {len(pts)} points; a curve needs at least {MIN_CURVE_POINTS}")
+        for i, (a, b) in enumerate(pairwise(pts), start=1):
+            if not (b[0] > a[0] and b[1] > a[1]):
+                problems.append(f".points.{i}: base_ml and pH must both rise strictly, {a} then {b}")
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
+
+    def to_params(self) -> TitrationCurve | None:
+        """The curve on the base-share axis, base_ml / (sample_ml + base_ml); None: the formula characterizer."""
+        if self.points is None or self.sample_ml is None:
+            return None
+        v = self.sample_ml
+        return titration_curve([ml / (v + ml) for ml, _ in self.points], [ph for _, ph in self.points])
+
+    def setpoint_problems(self, low: float, high: float) -> list[str]:
+        """The setpoint limits ``low``–``high`` outside the curve's pH: the controller would work off the lab data."""
+        if not self.points:
+            return []
+        lo, hi = self.points[0][1], self.points[-1][1]
+        if lo <= low and high <= hi:
+            return []
+        return [
+            f"strategy.characterizer.titration: {self.titration or 'points'}: the curve's pH {lo:g}–{hi:g} does not "
+            f"cover the setpoint limits setpoint.min–max {low:g}–{high:g} (titrate further, or narrow the limits)"
+        ]
+
+
 class StrategyConfig(Model):
     kind: StrategyKind = "hybrid"
     hybrid: HybridConfig = HybridConfig()
@@ -460,6 +598,18 @@ class StrategyConfig(Model):
     feedforward: FeedforwardConfig = FeedforwardConfig()
     model: ModelConfig = ModelConfig()
     buffer_estimation: BufferEstimationConfig = BufferEstimationConfig()
+    characterizer: CharacterizerConfig = CharacterizerConfig()
+
+    @model_validator(mode="after")
+    def _curve_excludes_buffer(self) -> StrategyConfig:
+        # The online estimate learns the CO2 figure of the formula's carbonate term; a lab curve already holds the
+        # effluent's and the reagent's buffers, and has no such figure to correct.
+        if self.characterizer.points is not None and self.buffer_estimation.enabled:
+            raise ValueError(
+                ".buffer_estimation.enabled: not with strategy.characterizer.titration (the lab curve already "
+                "holds the buffer the estimate would learn)"
+            )
+        return self
 
 
 if set(get_args(StrategyKind)) != set(OUTER_LOOPS):  # pragma: no cover - a programming error, caught at import

@@ -79,6 +79,17 @@ def summary(cfg: Config) -> str:
         f"  safety: FAILSAFE after {s.comm_loss_scans} bad scans -> valves {s.safe_acid_valve}/{s.safe_base_valve} %,"
         f" AUTO after {s.recover_scans} good; pH alarms {s.ph_low_alarm}/{s.ph_high_alarm}"
     )
+    ch = cfg.strategy.characterizer
+    curve, ibs = ch.to_params(), cfg.strategy.hybrid.initial_base_share
+    if curve is None:
+        lines.append("  characterizer: the sulfate–carbonate formula (strategy.hybrid)")
+    else:
+        lines.append(
+            f"  characterizer: titration {ch.titration or '(recorded points)'}, {len(curve.phs)} points on "
+            f"{ch.sample_ml:g} ml, pH {curve.phs[0]:g}–{curve.phs[-1]:g}; steepest at share "
+            f"{curve.equivalence_share:.4f} (strategy.hybrid.initial_base_share {ibs:.4f}, the share it is "
+            "referenced to)"
+        )
     lines.append(f"  feedforward {'on' if cfg.strategy.feedforward.enabled else 'off'}; logs -> {cfg.record.directory}")
     return "\n".join(lines)
 

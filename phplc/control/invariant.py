@@ -20,6 +20,11 @@ a first-order response of time constant ``closed_loop_time_s``: the mass balance
 integrator of its own: d is the integral action, and it is an estimate of the plant driven by the innovation, not by
 the control error, so saturation or a safety override cannot wind it up. At steady state the innovation is zero, so
 the pH is the setpoint whatever the carbonate belief: a wrong buffer belief costs dynamics, never offset.
+
+With a lab titration curve (``CurveObserver``) the one invariant is the tank's base share s, the fraction of its
+content that came from the base feed: linear in the mix like x (x = s·E − 2·C1 for feeds held at the lab's), its
+pH the curve's at s, the sulfate and carbonate already in the curve. The observer and law are the same with s for
+x; a feed off the lab's strength is a disturbance d, learned as above.
 """
 
 from __future__ import annotations
@@ -27,9 +32,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .curve import TitrationCurve
 from .titration import excess_base, titration_slope
 
-__all__ = ["InvariantObserver", "ModelParams", "ph_at_excess"]
+__all__ = ["CurveObserver", "InvariantObserver", "ModelParams", "ph_at_excess"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,3 +155,65 @@ class InvariantObserver:
         x_acid, x_base = -2.0 * c1, c2
         # rate = per_s·((1 − s)·x_acid + s·x_base − x), solved for s
         return (rate / per_s + self.x - x_acid) / (x_base - x_acid)
+
+
+class CurveObserver:
+    """``InvariantObserver`` on a lab curve: the tank's base share s (its pH the curve's), the same observer and law.
+
+    The feeds' concentrations do not enter (the curve holds them as the lab had them); their change is learned as the
+    disturbance d (1/s on s). The same interface as ``InvariantObserver``, so ``ModelOuter`` runs either.
+    """
+
+    __slots__ = ("curve", "d", "model_ph", "p", "reading", "x")
+
+    def __init__(self, p: ModelParams, curve: TitrationCurve) -> None:
+        self.p, self.curve = p, curve
+        self.x = math.nan  # the tank's base share
+        self.d = 0.0
+        self.model_ph = self.reading = math.nan
+
+    @property
+    def started(self) -> bool:
+        return math.isfinite(self.x)
+
+    def start(self, ph: float, alpha: float, carbonate: float) -> None:
+        """Start at the measured pH, taken as settled (``alpha``, ``carbonate``: not used, the curve has them)."""
+        self.x = self.curve.share_at(ph)
+        self.model_ph = self.reading = ph
+        self.d = 0.0
+
+    def predict(self, flows: tuple[float, float], feeds: tuple[float, float, float], dt: float) -> None:
+        """Mix the tank for ``dt`` with (acid, base) ``flows``: s moves toward the inflow's base share."""
+        f1, f2 = flows
+        if math.isfinite(f1) and math.isfinite(f2):  # a bad flow reading: the mixing is unknown, hold
+            f1, f2 = max(f1, 0.0), max(f2, 0.0)
+            total = f1 + f2
+            if total > 0.0:
+                k = math.exp(-total / self.p.flow_time_unit_s * dt / self.p.tank_volume)
+                s_in = f2 / total
+                self.x = s_in + (self.x - s_in) * k
+        self.x += self.d * dt
+        self.model_ph = self.curve.ph_at(self.x)
+        a = math.exp(-dt / self.p.electrode_tau_s)
+        self.reading = self.model_ph + (self.reading - self.model_ph) * a
+
+    def correct(self, ph: float, dt: float) -> None:
+        """Move the estimate toward what the electrode reads (the innovation mapped by the curve's slope)."""
+        p = self.p
+        innovation = ph - self.reading
+        dx = innovation * self.curve.dshare_dph(self.reading)
+        g = min(dt / p.observer_time_s, 1.0)
+        self.x += g * dx
+        self.reading += g * innovation
+        self.d += g * dx / p.disturbance_time_s
+
+    def rebuffer(self, scale: float, flow: float, setpoint: float) -> None:
+        """No buffer belief to change: the curve holds the buffer (check-config refuses the online estimate)."""
+
+    def share_for(self, setpoint: float, total_flow: float, feeds: tuple[float, float, float]) -> float:
+        """The base share of ``total_flow`` that moves s toward the curve's share at ``setpoint``."""
+        p = self.p
+        rate = (self.curve.share_at(setpoint) - self.x) / p.closed_loop_time_s - self.d
+        per_s = total_flow / p.flow_time_unit_s / p.tank_volume
+        # rate = per_s·(share − s), solved for the share
+        return rate / per_s + self.x

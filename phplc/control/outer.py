@@ -20,10 +20,11 @@ from typing import ClassVar, Protocol
 
 from .backlash import ValvesParams
 from .buffer import BufferEstimationParams
+from .curve import TitrationCurve
 from .feedforward import FeedforwardParams
 from .fuzzy import FuzzyParams
 from .inner import FlowLoopsParams
-from .invariant import InvariantObserver, ModelParams
+from .invariant import CurveObserver, InvariantObserver, ModelParams
 from .perscan import per_scan
 from .pid import PidOutput, PidParams, make_pid
 from .titration import excess_base, titration_slope
@@ -72,12 +73,16 @@ class StrategyParams:
     valves: ValvesParams
     model: ModelParams
     buffer: BufferEstimationParams
+    curve: TitrationCurve | None = None  # the lab titration curve in place of the sulfate–carbonate formula
 
 
 class ShareLoop:
     """pH error → base share: characterized proportional path plus the fuzzy velocity trim.
 
     share = base + trim + (K·(x_sp − x) + x_sp)/E, with x = excess_base(pH, α̂), E = excess base per unit share;
+    with a lab curve (``curve``) x/E is the curve's share at the pH less initial_base_share (the stoichiometric share
+    of the lab's feeds, which the feedforward's base replaces as measured) and E is 1, so at zero error the share is
+    the curve's at the setpoint, moved by what the feedforward sees the feeds move;
     d(trim)/dt = r·(u/100)·g, u the fuzzy output on the pH error e and g the titration curve's secant
     slope between pH and setpoint, (x_sp − x)/(E·e) — the local slope at the setpoint when e → 0. The secant
     makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape. r is trim_rate,
@@ -99,11 +104,13 @@ class ShareLoop:
         "_settled_s",
         "_start_share",
         "cfg",
+        "curve",
         "trim",
     )
 
-    def __init__(self, cfg: HybridParams) -> None:
+    def __init__(self, cfg: HybridParams, curve: TitrationCurve | None = None) -> None:
         self.cfg = cfg
+        self.curve = curve
         self.trim = 0.0
         self._armed = False  # the error has been inside trim_band since start-up / the last setpoint change
         self._fast_ok = False  # since then the error has stayed inside trim_fast_error for trim_arm_s: settled,
@@ -121,7 +128,12 @@ class ShareLoop:
     ) -> tuple[float, float, float]:
         """(x_sp, the titration slope at the setpoint, the trim's gain factor); see ``HybridParams.trim_slope_ph``."""
         key = (setpoint, excess_per_share, sulfate, carbonate)
-        if key != self._cache_key:
+        if key != self._cache_key and self.curve is not None:
+            c = self.curve  # in share (E = 1): the curve's share less the nominal stoichiometric one
+            slope = c.dshare_dph(setpoint)
+            factor = 1.0 if self.cfg.trim_slope_ph is None else min(1.0, c.dshare_dph(self.cfg.trim_slope_ph) / slope)
+            self._cache_key, self._cache = key, (c.share_at(setpoint) - self.cfg.initial_base_share, slope, factor)
+        elif key != self._cache_key:
             cfg = self.cfg
             k1, k2 = cfg.sulfate_k1, cfg.sulfate_k2
             x_sp = excess_base(setpoint, sulfate, k1, k2, carbonate)
@@ -145,8 +157,11 @@ class ShareLoop:
         self, ph: float, setpoint: float, excess_per_share: float, sulfate: float, old: float, new: float
     ) -> None:
         """The tank's believed carbonate changes from ``old`` to ``new`` (mol/L): move the trim by what that moves
-        the characterized path at this pH and setpoint, so this scan's share is the same (bumpless)."""
+        the characterized path at this pH and setpoint, so this scan's share is the same (bumpless). A lab curve has
+        no carbonate term: nothing moves."""
         cfg = self.cfg
+        if self.curve is not None:
+            return
         ph = min(max(ph, 0.0), 14.0)
 
         def path(carbonate: float) -> float:
@@ -180,8 +195,13 @@ class ShareLoop:
         # The characterizer lives on the aqueous pH scale; a garbled but finite reading must not overflow 10**pH.
         ph = min(max(ph, 0.0), 14.0)
         k1, k2 = cfg.sulfate_k1, cfg.sulfate_k2
-        x_sp, slope_sp, g_factor = self._setpoint_terms(setpoint, excess_per_share, sulfate, carbonate)
-        x = excess_base(ph, sulfate, k1, k2, carbonate)
+        if self.curve is not None:  # the curve's share offset: x/E directly, the sulfate and carbonate in the curve
+            excess_per_share = 1.0
+            x_sp, slope_sp, g_factor = self._setpoint_terms(setpoint, 1.0, 0.0, 0.0)
+            x = self.curve.share_at(ph) - cfg.initial_base_share
+        else:
+            x_sp, slope_sp, g_factor = self._setpoint_terms(setpoint, excess_per_share, sulfate, carbonate)
+            x = excess_base(ph, sulfate, k1, k2, carbonate)
         p = self._path(x_sp, x, excess_per_share)
         e = setpoint - ph
         g = ((x_sp - x) / (excess_per_share * e) if abs(e) > 1e-06 else slope_sp) * g_factor
@@ -284,7 +304,7 @@ class HybridOuter:
 
     def __init__(self, p: StrategyParams) -> None:
         self.fuzzy = p.fuzzy.block()
-        self.loop = ShareLoop(p.hybrid)
+        self.loop = ShareLoop(p.hybrid, p.curve)
 
     @property
     def share_limits(self) -> tuple[float, float]:
@@ -342,7 +362,8 @@ class ModelOuter:
 
     It keeps no integrator of its own (the observer's disturbance estimate is its integral action, driven by the
     innovation), so an override or saturation needs no tracking: the observer follows the measured flows whatever
-    the valves were given.
+    the valves were given. With a lab curve the observer is ``CurveObserver`` (the tank's base share in place of the
+    three invariants).
     """
 
     __slots__ = ("_limits", "_start_share", "co2_per_naoh", "observer", "total_flow")
@@ -350,7 +371,11 @@ class ModelOuter:
 
     def __init__(self, p: StrategyParams) -> None:
         h = p.hybrid
-        self.observer = InvariantObserver(p.model, h.sulfate_k1, h.sulfate_k2)
+        self.observer: InvariantObserver | CurveObserver = (
+            InvariantObserver(p.model, h.sulfate_k1, h.sulfate_k2)
+            if p.curve is None
+            else CurveObserver(p.model, p.curve)
+        )
         self._limits = (h.share_min, h.share_max)
         self.total_flow = h.total_flow
         self.co2_per_naoh = h.base_carbonate_per_naoh
