@@ -16,9 +16,11 @@ from hypothesis import strategies as st
 from phplc.cli.main import main
 from phplc.config import Config, ConfigError, load_config, merge_patch, parse_config
 from phplc.control.curve import TitrationCurve, titration_curve
+from phplc.control.invariant import CurveObserver
 from phplc.control.signals import ControllerInputs
 from phplc.control.strategy import ProcessInputs, Strategy
 from phplc.engine.controller import Controller
+from phplc.strategy_config import ModelConfig
 from plant_emulator.chemistry.titration import TitrationStreams
 from plant_emulator.plants.params import PlantParams
 from plant_emulator.plants.plant import Plant
@@ -317,3 +319,20 @@ def test_on_the_pilot_a_lab_curve_holds_the_setpoint_as_well_as_the_formula(kind
     print(kind, "IAE", round(f_iae, 1), round(c_iae, 1), "held", [round(r["held"], 3) for r in formula + curve])
     assert c_iae <= 1.05 * f_iae
     assert max(r["held"] for r in curve) <= max(r["held"] for r in formula) + 0.03
+
+
+def test_the_curve_observer_mixes_the_tanks_base_share_exactly() -> None:
+    """Acid alone for 100 s: the tank's base share relaxes to 0 with time constant V/F, its pH the curve's."""
+    p = ModelConfig().to_params()
+    c = curve_of(strong_points())
+    obs = CurveObserver(p, c)
+    obs.start(7.0, 0.0, 0.0)
+    s0 = obs.x
+    assert s0 == pytest.approx(c.share_at(7.0))
+    for _ in range(1000):
+        obs.predict((0.3, 0.0), (0.0, 0.0, 0.0), 0.1)
+    assert obs.x == pytest.approx(s0 * math.exp(-0.3 / 60.0 * 100.0 / p.tank_volume), rel=1e-12)
+    assert obs.model_ph == pytest.approx(c.ph_at(obs.x), abs=1e-12)
+    # The law at the settled setpoint asks for the curve's share there.
+    obs.start(9.0, 0.0, 0.0)
+    assert obs.share_for(9.0, 0.75, (0.0, 0.0, 0.0)) == pytest.approx(c.share_at(9.0), abs=1e-12)
