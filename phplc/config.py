@@ -22,6 +22,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, StrictBool, ValidationError, field_validator, model_validator
 
+from .control.oscillation import OscillationParams
 from .control.outer import StrategyParams
 from .control.safety import SafetyParams
 from .control.setpoint import SetpointParams
@@ -265,6 +266,56 @@ class MetricsConfig(Model):
     port: int = Field(9712, ge=0, le=65535, description="TCP port (0: any free port)")
 
 
+class OscillationConfig(Model):
+    """``[oscillation]``: Hägglund's limit-cycle detector on the pH error and the gain back-off it drives
+    (phplc/control/oscillation.py; docs/strategy.md, "Limit cycles"). Off by default."""
+
+    enabled: bool = False
+    amplitude: float = Field(
+        0.1, gt=0, le=2, description="a, pH: the largest acceptable cycle amplitude; IAE_lim = 2·a/ω_u"
+    )
+    filter_s: float | None = Field(
+        None, ge=0, description="s: first-order filter on the error against noise crossings (None: period_s / 20)"
+    )
+    period_s: float = Field(35.0, gt=0, le=3600, description="T_u: the loop's expected (ultimate) period, ω_u = 2π/T_u")
+    estimate_period: bool = Field(
+        False, description="follow the period of the detected half periods, bounded to ½–2× period_s"
+    )
+    n_lim: float = Field(10.0, gt=0, description="more detections than this within the supervision time: declared")
+    supervision_periods: float = Field(
+        50.0, gt=0, description="T_sup = this × period_s: the forgetting time constant of the detection count"
+    )
+    holdoff_s: float | None = Field(
+        None, ge=0, description="no detection for this long after a setpoint change (None: 3 × period_s)"
+    )
+    backoff: float = Field(0.7, gt=0, lt=1, description="the pH loop's gain factor × this on each declaration")
+    min_gain: float = Field(0.25, gt=0, le=1, description="the gain factor's lower bound")
+    quiet_s: float | None = Field(
+        None,
+        gt=0,
+        description="s without a detection before the alarm clears and the gain recovers (None: 10 × period_s)",
+    )
+    recovery_s: float | None = Field(
+        None, gt=0, description="s for the gain to ramp from min_gain back to 1 (None: 5 supervision times)"
+    )
+
+    def to_params(self) -> OscillationParams:
+        t_sup = self.supervision_periods * self.period_s
+        return OscillationParams(
+            amplitude=self.amplitude,
+            filter_s=self.period_s / 20.0 if self.filter_s is None else self.filter_s,
+            period_s=self.period_s,
+            estimate_period=self.estimate_period,
+            n_lim=self.n_lim,
+            supervision_s=t_sup,
+            holdoff_s=3.0 * self.period_s if self.holdoff_s is None else self.holdoff_s,
+            backoff=self.backoff,
+            min_gain=self.min_gain,
+            quiet_s=10.0 * self.period_s if self.quiet_s is None else self.quiet_s,
+            recovery_s=5.0 * t_sup if self.recovery_s is None else self.recovery_s,
+        )
+
+
 class Config(Model):
     plant: PlantInfo = PlantInfo()
     devices: Annotated[list[Device], Field(min_length=1)]
@@ -281,6 +332,7 @@ class Config(Model):
     logging: LoggingConfig = LoggingConfig()
     operator: OperatorConfig = OperatorConfig()
     metrics: MetricsConfig = MetricsConfig()
+    oscillation: OscillationConfig = OscillationConfig()
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Config:

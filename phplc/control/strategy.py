@@ -161,9 +161,17 @@ class Strategy:
         return replace(ox, carbonate=naoh * c)
 
     def step(
-        self, x: ProcessInputs, setpoint: float, dt: float, applied: tuple[float, float] | None = None
+        self,
+        x: ProcessInputs,
+        setpoint: float,
+        dt: float,
+        applied: tuple[float, float] | None = None,
+        gain: float = 1.0,
     ) -> StrategyOutput:
-        """One scan. ``applied``: the valve commands actually written last scan, if safety overrode them."""
+        """One scan. ``applied``: the valve commands actually written last scan, if safety overrode them.
+        ``gain``: the factor on the pH error the outer loop sees (the oscillation back-off,
+        phplc/control/oscillation.py): applied to the error, so it scales every kind's loop gain alike, and at 1
+        the loop sees the pH as measured."""
         h = self.hybrid
         if not self._started:
             self._start(x)
@@ -218,6 +226,8 @@ class Strategy:
             )
             if self.buffer is not None:
                 ox = self._estimate_buffer(ox, x, base * base_conc, dt)
+            if gain != 1.0:  # after the buffer estimate, which must see the pH as it is
+                ox.ph = setpoint - gain * (setpoint - ph)
             out = self.outer.step(ox, dt)
             self._share, u, ph_out = out.share, out.fuzzy_output, out.ph_pid
         share = self._share

@@ -1,5 +1,9 @@
 """The control program: setpoint → strategy → safety, wired once, executed once per scan. Pure and deterministic.
 
+With ``[oscillation]`` on, the limit-cycle detector (phplc/control/oscillation.py) runs on the pH error before the
+strategy, which it gives its gain factor, and its alarm, ``oscillation``, joins safety's (so it reaches the events,
+the metrics and the operator interface the way every alarm does).
+
 Everything the program needs arrives in ``ControllerInputs`` (values with bad quality already turned into NaN, the
 scan time and period, operator requests), so a logged scan can be re-executed bit for bit by ``phplc replay
 --verify``. The shell (scan engine) reads tags, calls ``step`` and writes what comes out.
@@ -8,8 +12,10 @@ scan time and period, operator requests), so a logged scan can be re-executed bi
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from ..config import Config
+from ..control.oscillation import OscillationDetector, OscillationOutput
 from ..control.perscan import per_scan
 from ..control.safety import Safety, SafetyInputs, SafetyOutput
 from ..control.setpoint import SetpointBlock, SetpointOutput
@@ -21,6 +27,8 @@ NAN = math.nan
 #: scale on a tag without valid limits; it is treated like bad quality (NaN: held, alarmed, FAILSAFE after
 #: ``comm_loss_scans``) instead of overflowing a block's arithmetic (the PIDs refuse non-finite intermediates).
 IMPLAUSIBLE = 1e12
+#: The alarm the oscillation detector raises.
+OSCILLATION_ALARM = "oscillation"
 
 
 def _usable(v: float) -> float:
@@ -32,6 +40,7 @@ class ControllerOutputs:
     setpoint: SetpointOutput
     strategy: StrategyOutput
     safety: SafetyOutput
+    oscillation: OscillationOutput | None = None  # None: the detector is off
 
     @property
     def acid_valve(self) -> float:
@@ -49,12 +58,34 @@ class Controller:
         self.strategy = Strategy(cfg.strategy_params())
         self.safety = Safety(cfg.safety.to_params(), self.strategy.initial_valves)
         self._override_prev: tuple[float, float] | None = None
+        osc = cfg.oscillation
+        self.oscillation = OscillationDetector(osc.to_params()) if osc.enabled else None
+        self._sp_prev = NAN  # the first scan counts as a setpoint change: its transient is no cycle either
+        self._osc_alarm = False
+
+    def _with_alarm(self, sf: SafetyOutput, on: bool) -> SafetyOutput:
+        """``sf`` with the oscillation alarm active, raised or cleared as ``on`` says."""
+        was, self._osc_alarm = self._osc_alarm, on
+        if not (on or was):
+            return sf
+        name = OSCILLATION_ALARM
+        alarms = tuple(sorted({*sf.alarms, name})) if on else sf.alarms
+        raised = tuple(sorted({*sf.raised, name})) if on and not was else sf.raised
+        cleared = tuple(sorted({*sf.cleared, name})) if was and not on else sf.cleared
+        return replace(sf, alarms=alarms, raised=raised, cleared=cleared)
 
     def step(self, x: ControllerInputs) -> ControllerOutputs:
         if x.setpoint_override is not None:
             self.setpoint.set_override(x.setpoint_override, x.t)
         sp = self.setpoint.step(x.t, x.dt)
         ph, acid_flow, base_flow = _usable(x.ph), _usable(x.acid_flow), _usable(x.base_flow)
+        osc: OscillationOutput | None = None
+        gain = 1.0
+        if self.oscillation is not None:
+            changed = sp.value != self._sp_prev
+            self._sp_prev = sp.value
+            osc = self.oscillation.step(sp.value - ph, x.dt, changed)
+            gain = osc.gain
         acid_position, base_position = _usable(x.acid_valve_position), _usable(x.base_valve_position)
         st = self.strategy.step(
             ProcessInputs(
@@ -69,6 +100,7 @@ class Controller:
             sp.value,
             x.dt,
             self._override_prev,
+            gain,
         )
         sf = self.safety.step(
             SafetyInputs(
@@ -86,4 +118,6 @@ class Controller:
             x.operator,
         )
         self._override_prev = (sf.acid_valve, sf.base_valve) if sf.overridden else None
-        return ControllerOutputs(sp, st, sf)
+        if osc is None:
+            return ControllerOutputs(sp, st, sf)
+        return ControllerOutputs(sp, st, self._with_alarm(sf, osc.oscillating), osc)

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from operator import attrgetter
 from typing import Any, Protocol
 
+from ..control.oscillation import OscillationOutput
 from ..control.safety import Mode, OperatorRequest, SafetyOutput
 from ..control.setpoint import SetpointOutput
 from ..control.signals import INPUT_ROLES, ControllerInputs
@@ -45,6 +46,8 @@ class ProgramOutputs(Protocol):
     def strategy(self) -> StrategyOutput: ...
     @property
     def safety(self) -> SafetyOutput: ...
+    @property
+    def oscillation(self) -> OscillationOutput | None: ...
 
 
 def _num(x: float) -> float | None:
@@ -69,7 +72,7 @@ def output_fields(y: ProgramOutputs) -> dict[str, Any]:
     isfinite = _isfinite  # the finite-or-None conversions are written out: a call each costs more than the test
     fuzzy, ff, acid_sp, base_sp = st.fuzzy_output, st.feedforward_share, st.acid_flow_sp, st.base_flow_sp
     c1, c2, co2 = st.acid_conc_est, st.base_conc_est, st.co2_per_naoh
-    return {
+    out = {
         "sp": sp.value,
         "sp_target": sp.target,
         "fuzzy": fuzzy if isfinite(fuzzy) else None,
@@ -88,6 +91,22 @@ def output_fields(y: ProgramOutputs) -> dict[str, Any]:
         "mode": _MODE_VALUE[sf.mode],
         "overridden": sf.overridden,
         "alarms": list(sf.alarms),
+    }
+    osc = y.oscillation
+    if osc is not None:  # only with [oscillation] on: the shipped configs' records keep their shape
+        out["osc"] = _osc(osc)
+    return out
+
+
+def _osc(o: OscillationOutput) -> dict[str, Any]:
+    return {
+        "on": o.oscillating,
+        "detections": o.detections,
+        "declarations": o.declarations,
+        "half_period_s": _num(o.half_period_s),
+        "amplitude": _num(o.amplitude),
+        "period_s": o.period_s,
+        "gain": o.gain,
     }
 
 

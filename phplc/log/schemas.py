@@ -112,6 +112,18 @@ def scan_schema(roles: Iterable[str]) -> dict[str, Any]:
             "mode": _MODE,
             "overridden": _BOOL,
             "alarms": {"type": "array", "items": _STR, "description": "alarms active this scan"},
+            "osc": _obj(
+                "the oscillation detector ([oscillation] on only): Hägglund's IAE detector and the gain back-off",
+                {
+                    "on": _BOOL,
+                    "detections": {"type": "number", "description": "load detections, exponentially forgotten"},
+                    "declarations": _INT,
+                    "half_period_s": {"type": "number", "description": "the last half period of the error, s"},
+                    "amplitude": {"type": "number", "description": "peak |error| of the last detection, pH"},
+                    "period_s": {"type": "number", "description": "the period the IAE limit uses, s"},
+                    "gain": {"type": "number", "description": "the factor on the pH loop's error"},
+                },
+            ),
             "write_ok": _BOOL,
             "band": _obj(
                 "pH alarm limits (safety.ph_low_alarm, ph_high_alarm), for plotting beside the pH",

@@ -178,4 +178,16 @@ def _record_metrics(rec: Mapping[str, Any], cfg: Config) -> Iterable[Metric]:
         alarms.add_metric([name], 1.0 if name in active else 0.0)
     t = GaugeMetricFamily("phplc_scan_time_seconds", "Scan time of the last scan since start (plant time in lockstep)")
     t.add_metric([], float(rec["t"]))
-    return (ph, sp, target, valves, flows, flow_sps, mode, alarms, t)
+    osc = rec.get("osc")
+    if osc is None:  # the detector is off
+        return (ph, sp, target, valves, flows, flow_sps, mode, alarms, t)
+    on = GaugeMetricFamily(
+        "phplc_oscillation", "1 while a limit cycle is declared (Hägglund's detector)", value=1.0 if osc["on"] else 0.0
+    )
+    gain = GaugeMetricFamily(
+        "phplc_oscillation_gain", "The back-off factor on the pH loop's error", value=float(osc["gain"])
+    )
+    declared = GaugeMetricFamily(
+        "phplc_oscillation_declarations", "Limit cycles declared since start", value=float(osc["declarations"])
+    )
+    return (ph, sp, target, valves, flows, flow_sps, mode, alarms, t, on, gain, declared)

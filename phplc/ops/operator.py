@@ -56,6 +56,7 @@ ALARM_BITS = (
     "acid_valve_discrepancy",
     "base_valve_discrepancy",
     "recording_failed",
+    "oscillation",  # the limit-cycle detector ([oscillation] on)
 )
 ALARM_OTHER_BIT = 15
 #: Bits of the ``status`` register.
