@@ -19,17 +19,29 @@ import ast
 import importlib
 import subprocess
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-PACKAGE = ROOT / "phplc"
+from .importgraph import (
+    ROOT,
+    Import,
+    Layers,
+    find_cycle,
+    graph,
+    imports,
+    layer,
+    located_imports,
+    oversized,
+    package_files,
+    upward_imports,
+)
+
+FILES = package_files("phplc")
 
 #: The layers, lowest first: a module may import from its own layer and the ones below, never above. ``phplc.config``
 #: and the helpers at the top of the package (the config-error type, the version) sit between control and the engine.
-LAYERS: tuple[tuple[str, ...], ...] = (
+LAYERS: Layers = (
     ("phplc.control",),
     (
         "phplc.config",
@@ -46,80 +58,11 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 )
 
 
-def _module_name(path: Path) -> str:
-    parts = path.relative_to(ROOT).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
-def _is_type_checking(node: ast.If) -> bool:
-    test = node.test
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
-    )
-
-
-@dataclass(frozen=True)
-class Import:
-    """One imported name: ``target`` (absolute), where, and whether it runs only inside a function (``lazy``) and
-    there inside an ``if`` (``branch``)."""
-
-    target: str
-    line: int
-    lazy: bool
-    branch: bool
-
-
-def _located_imports(path: Path, name: str, *, type_checking: bool = False) -> list[Import]:
-    """Every module (or package attribute) ``path`` imports, with where; ``type_checking``: also those under
-    ``if TYPE_CHECKING:`` (which never run, so the graph leaves them out)."""
-    tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
-    is_package = path.name == "__init__.py"
-    out: list[Import] = []
-
-    def visit(node: ast.AST, lazy: bool, branch: bool) -> None:
-        if isinstance(node, ast.If) and _is_type_checking(node) and not type_checking:
-            for stmt in node.orelse:
-                visit(stmt, lazy, branch)
-            return
-        if isinstance(node, ast.Import):
-            out.extend(Import(a.name, node.lineno, lazy, branch) for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = name.split(".") if is_package else name.split(".")[:-1]
-                base = base[: len(base) - (node.level - 1)]
-                module = ".".join([*base, node.module] if node.module else base)
-            else:
-                module = node.module or ""
-            out.append(Import(module, node.lineno, lazy, branch))
-            out.extend(Import(f"{module}.{a.name}", node.lineno, lazy, branch) for a in node.names)
-        inner = lazy or isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda)
-        for child in ast.iter_child_nodes(node):
-            visit(child, inner, branch or (lazy and isinstance(node, ast.If)))
-
-    visit(tree, False, False)
-    return out
-
-
-def _imports(path: Path, name: str) -> set[str]:
-    """Absolute names of every module (or package attribute) ``path`` imports at run time."""
-    return {i.target for i in _located_imports(path, name)}
-
-
-def _graph() -> dict[str, set[str]]:
-    files = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
-    graph: dict[str, set[str]] = {}
-    for name, path in files.items():
-        # Only edges to modules of this package that exist (``from .x import y`` names y too: kept if y is one).
-        graph[name] = {m for m in _imports(path, name) if m in files and m != name}
-    return graph
-
-
-GRAPH = _graph()
+GRAPH = graph(package_files("phplc"))
 
 
 def _external(name: str) -> set[str]:
-    path = next(p for p in PACKAGE.rglob("*.py") if _module_name(p) == name)
-    return {m.split(".")[0] for m in _imports(path, name)}
+    return {m.split(".")[0] for m in imports(FILES[name], name)}
 
 
 def test_the_walk_sees_the_package() -> None:
@@ -135,50 +78,17 @@ def test_control_imports_neither_pydantic_nor_the_config(module: str) -> None:
 
 
 def test_no_import_cycles() -> None:
-    """Depth-first search for a back edge; the first cycle found is reported whole."""
-    state: dict[str, int] = {}  # 1: on the stack, 2: done
-    stack: list[str] = []
-
-    def visit(node: str) -> list[str] | None:
-        state[node] = 1
-        stack.append(node)
-        for nxt in sorted(GRAPH[node]):
-            if state.get(nxt) == 1:
-                return [*stack[stack.index(nxt) :], nxt]
-            if nxt not in state and (cycle := visit(nxt)) is not None:
-                return cycle
-        stack.pop()
-        state[node] = 2
-        return None
-
-    for node in sorted(GRAPH):
-        if node not in state:
-            cycle = visit(node)
-            assert cycle is None, "import cycle: " + " -> ".join(cycle)
-
-
-def _layer(module: str) -> int | None:
-    for i, prefixes in enumerate(LAYERS):
-        if any(module == p or module.startswith(p + ".") for p in prefixes):
-            return i
-    return None
+    cycle = find_cycle(GRAPH)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
 def test_every_module_has_a_layer() -> None:
-    assert [m for m in GRAPH if m != "phplc" and _layer(m) is None] == []
+    assert [m for m in GRAPH if m != "phplc" and layer(m, LAYERS) is None] == []
 
 
 def test_layers_point_down() -> None:
-    upward = []
-    for module, deps in GRAPH.items():
-        mine = _layer(module)
-        if mine is None:
-            continue
-        for dep in deps:
-            theirs = _layer(dep)
-            if theirs is not None and theirs > mine:
-                upward.append(f"{module} -> {dep}")
-    assert not upward, "imports against the layering: " + ", ".join(sorted(upward))
+    upward = upward_imports(GRAPH, LAYERS)
+    assert not upward, "imports against the layering: " + ", ".join(upward)
 
 
 def test_readme_layout_lists_every_module() -> None:
@@ -207,8 +117,7 @@ EMULATOR_TOOLS = frozenset(
 #: The one module outside them that may import them: inside the subcommand's branch of a function, so ``phplc run``,
 #: ``check-config`` and ``replay`` never execute that import.
 DISPATCHER = "phplc.cli.main"
-FILES = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
-LOCATED = {name: _located_imports(path, name) for name, path in FILES.items()}
+LOCATED = {name: located_imports(path, name) for name, path in FILES.items()}
 
 
 def _is_emulator(target: str) -> bool:
@@ -390,5 +299,4 @@ MAX_LINES = 650
 
 @pytest.mark.parametrize("module", sorted(GRAPH))
 def test_no_module_is_over_650_lines(module: str) -> None:
-    n = len(FILES[module].read_text(encoding="utf-8").splitlines())
-    assert n <= MAX_LINES, f"{module} is {n} lines (> {MAX_LINES}): split it by role"
+    assert oversized(FILES[module], MAX_LINES) is None
