@@ -279,9 +279,8 @@ def test_pymodbus_public_api_is_known() -> None:
 
 
 def test_only_the_public_pymodbus_api_is_imported() -> None:
-    """Known violations until the Modbus-server change is merged: plant_emulator/tcpserver.py
-    (pymodbus.server.requesthandler, pymodbus.transaction), plant_emulator/registers.py and tests/test_tags.py
-    (pymodbus.client.mixin); that change removes or rewrites them, and this test then passes."""
+    """Only names pymodbus lists as public: its internals change in patch releases (3.16.3 changed the request
+    handler an earlier server of ours subclassed, and every server timed out)."""
     uses = _pymodbus_uses()
     assert any(f == "phplc/io/modbus.py" for f, *_ in uses), "the walk found no pymodbus import"  # not vacuous
     bad = []
