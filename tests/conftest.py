@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -19,6 +21,16 @@ EMULATOR_TOML = ROOT / "config" / "emulator.toml"
 PILOT_IDEAL_TOML = ROOT / "config" / "pilot-ideal.toml"
 
 EmulatorFactory = Callable[..., ThreadedEmulator]
+
+
+def wait_for_port_file(proc: subprocess.Popen[bytes], port_file: Path, timeout_s: float = 30.0) -> int:
+    """The port a ``plant-emulator serve --port-file`` child wrote, once it has; fails if it exits or times out."""
+    deadline = time.monotonic() + timeout_s
+    while not port_file.exists() or not port_file.read_text().strip():
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        assert time.monotonic() < deadline, "emulator did not start"
+        time.sleep(0.05)
+    return int(port_file.read_text())
 
 
 @pytest.fixture

@@ -28,7 +28,7 @@ from plant_emulator.devices.registers import (
     TagEncoding,
 )
 
-from .conftest import ROOT, EmulatorFactory
+from .conftest import ROOT, EmulatorFactory, wait_for_port_file
 
 
 def client(port: int) -> ModbusTcpClient:
@@ -338,12 +338,7 @@ def test_serve_cli_lockstep_and_sigterm(tmp_path: Path) -> None:
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     try:
-        deadline = time.monotonic() + 30
-        while not port_file.exists() or not port_file.read_text().strip():
-            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-            assert time.monotonic() < deadline, "emulator did not start"
-            time.sleep(0.05)
-        c = client(int(port_file.read_text()))
+        c = client(wait_for_port_file(proc, port_file))
         try:
             assert not c.write_register(4, 10, device_id=1).isError()
             rr = c.read_input_registers(16, count=2, device_id=1)

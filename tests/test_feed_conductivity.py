@@ -14,7 +14,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +33,7 @@ from plant_emulator.plants.instruments import conductivity_mscm
 from plant_emulator.plants.params import PlantParams, load_plant_params
 from plant_emulator.plants.plant import Plant
 
-from .conftest import ROOT, EmulatorFactory
+from .conftest import ROOT, EmulatorFactory, wait_for_port_file
 
 PILOT_TOML = ROOT / "config" / "plants" / "pilot.toml"
 FEED_RANGE = np.geomspace(0.005, 0.2, 12)
@@ -207,14 +206,10 @@ def test_plant_emulator_serve_takes_such_a_plant_file(tmp_path: Path) -> None:
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     try:
-        deadline = time.monotonic() + 30
-        while not port_file.exists() or not port_file.read_text().strip():
-            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-            assert time.monotonic() < deadline, "emulator did not start"
-            time.sleep(0.05)
+        port = wait_for_port_file(proc, port_file)
         regmap = RegisterMap.build()
         spec = regmap.by_name["acid_conductivity"]
-        c = ModbusTcpClient("127.0.0.1", port=int(port_file.read_text()), timeout=2, retries=0)
+        c = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
         assert c.connect()
         try:
             rr = c.read_input_registers(spec.address, count=spec.count, device_id=1)

@@ -72,6 +72,19 @@ def ph_at_excess(
     return p
 
 
+def _inflow(flows: tuple[float, float], dt: float, p: ModelParams) -> tuple[float, float, float, float] | None:
+    """(acid, base, total flow, the tank's decay factor over ``dt``) for both observers' mixing; None when the
+    mixing is unknown (a bad flow reading: hold) or nothing flows."""
+    f1, f2 = flows
+    if not (math.isfinite(f1) and math.isfinite(f2)):
+        return None
+    f1, f2 = max(f1, 0.0), max(f2, 0.0)
+    total = f1 + f2
+    if total <= 0.0:
+        return None
+    return f1, f2, total, math.exp(-total / p.flow_time_unit_s * dt / p.tank_volume)
+
+
 class InvariantObserver:
     """The tank's invariants and the electrode's reading, predicted from flows and corrected from the pH.
 
@@ -100,19 +113,16 @@ class InvariantObserver:
 
     def predict(self, flows: tuple[float, float], feeds: tuple[float, float, float], dt: float) -> None:
         """Mix the tank for ``dt`` with (acid, base) ``flows`` of feeds (C1 H2SO4, C2 NaOH, CO2 per NaOH)."""
-        f1, f2 = flows
-        if math.isfinite(f1) and math.isfinite(f2):  # a bad flow reading: the mixing is unknown, hold
-            f1, f2 = max(f1, 0.0), max(f2, 0.0)
-            total = f1 + f2
-            if total > 0.0:
-                c1, c2, co2 = feeds
-                k = math.exp(-total / self.p.flow_time_unit_s * dt / self.p.tank_volume)
-                x_in = (f2 * c2 - 2.0 * f1 * c1) / total
-                a_in = f1 * c1 / total
-                c_in = f2 * c2 * co2 / total
-                self.x = x_in + (self.x - x_in) * k
-                self.alpha = a_in + (self.alpha - a_in) * k
-                self.carbonate = c_in + (self.carbonate - c_in) * k
+        mix = _inflow(flows, dt, self.p)
+        if mix is not None:
+            f1, f2, total, k = mix
+            c1, c2, co2 = feeds
+            x_in = (f2 * c2 - 2.0 * f1 * c1) / total
+            a_in = f1 * c1 / total
+            c_in = f2 * c2 * co2 / total
+            self.x = x_in + (self.x - x_in) * k
+            self.alpha = a_in + (self.alpha - a_in) * k
+            self.carbonate = c_in + (self.carbonate - c_in) * k
         self.x += self.d * dt
         self.model_ph = ph_at_excess(self.x, self.alpha, self.carbonate, self.k1, self.k2, self.model_ph)
         a = math.exp(-dt / self.p.electrode_tau_s)
@@ -184,14 +194,11 @@ class CurveObserver:
 
     def predict(self, flows: tuple[float, float], feeds: tuple[float, float, float], dt: float) -> None:
         """Mix the tank for ``dt`` with (acid, base) ``flows``: s moves toward the inflow's base share."""
-        f1, f2 = flows
-        if math.isfinite(f1) and math.isfinite(f2):  # a bad flow reading: the mixing is unknown, hold
-            f1, f2 = max(f1, 0.0), max(f2, 0.0)
-            total = f1 + f2
-            if total > 0.0:
-                k = math.exp(-total / self.p.flow_time_unit_s * dt / self.p.tank_volume)
-                s_in = f2 / total
-                self.x = s_in + (self.x - s_in) * k
+        mix = _inflow(flows, dt, self.p)
+        if mix is not None:
+            _, f2, total, k = mix
+            s_in = f2 / total
+            self.x = s_in + (self.x - s_in) * k
         self.x += self.d * dt
         self.model_ph = self.curve.ph_at(self.x)
         a = math.exp(-dt / self.p.electrode_tau_s)
