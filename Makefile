@@ -26,7 +26,7 @@ COMPILE := CUSTOM_COMPILE_COMMAND="make lock" $(LOCK_VENV)/bin/pip-compile -q --
 lock:
 	$(PY) -m venv $(LOCK_VENV)
 	$(LOCK_VENV)/bin/python -m pip install -q --upgrade pip 'pip-tools>=7.4'
-	printf 'pip\nsetuptools>=77\nwheel\n' | $(COMPILE) --upgrade --extra dev --extra plot --extra bench \
+	printf 'pip\nsetuptools>=77\nwheel\n' | $(COMPILE) --upgrade --extra dev --extra plot --extra bench --extra live --extra opcua \
 	  -o requirements.lock pyproject.toml -
 	printf 'pip\nsetuptools>=77\nwheel\n' | $(COMPILE) -c requirements.lock -o requirements-runtime.lock pyproject.toml -
 
