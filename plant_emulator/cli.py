@@ -156,7 +156,8 @@ def cmd_lab_titrate(args: argparse.Namespace) -> int:
     if len(names) != 1:
         print("titrate --lab: one --plant at a time", file=sys.stderr)
         return 2
-    plant = _load(argparse.Namespace(plant=names[0])).plant
+    overrides = args.set or []
+    plant = _load(argparse.Namespace(plant=names[0]), overrides).plant
     try:
         result, comments = titrate.run_lab(
             plant,
@@ -172,6 +173,8 @@ def cmd_lab_titrate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"titrate --lab: {exc}", file=sys.stderr)
         return 2
+    if overrides:  # another batch than the plant file's: say which, in the record itself
+        comments = [f"plant file overridden: {', '.join(overrides)}", *comments]
     text = titrate.lab_csv(Path(names[0]).stem, result, comments)
     if args.out:
         Path(args.out).write_text(text, encoding="utf-8")
@@ -270,6 +273,12 @@ def build_parser() -> argparse.ArgumentParser:
     lab.add_argument("--max-base-ml", type=float, help="stop after this much base, ml (default 20 samples)")
     lab.add_argument("--noise-ph", type=float, default=0.0, help="reading noise sd, pH (default 0: exact)")
     lab.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    lab.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="titrate another batch than the plant file's, e.g. acid_line.feed_concentration_mol_l=0.06 (repeatable)",
+    )
     titr.set_defaults(func=cmd_titrate)
     return parser
 

@@ -17,6 +17,7 @@ from phplc.tools.experiment_report import (
     disturbance_metrics,
     evaluate,
     find,
+    hold_metrics,
     lookup,
     percent_within,
     publish,
@@ -122,6 +123,35 @@ def test_step_metrics_on_a_known_signal() -> None:
     assert step["settle_time_s"] == pytest.approx(55.0, abs=1.0)  # 3·exp(−t/20) ≤ 0.2 from t = 54.2 s
     assert lookup({"a": {"steps": [step]}}, "a.steps.0.to_ph") == 10.0
     assert lookup({"a": {"steps": []}}, "a.steps.3.to_ph") is None
+
+
+def test_transient_overshoot_and_the_plateau_hold_are_scored_apart() -> None:
+    """The square wave's scoring (control issue, question c): a late excursion counts against the hold, not the
+    transient; the hold is the plateau's last 200 s within ±0.3."""
+    dt = 1.0
+    t = [float(k) for k in range(600)]
+    sp = [7.0] * 100 + [8.5] * 500
+    ph = [7.0 if k < 100 else 8.5 - 1.5 * 2.718281828 ** (-(k - 100) / 10.0) for k in range(600)]
+    ph[130] = 8.62  # within 90 s of reaching 90 % (t ≈ 123 s): the transient's
+    ph[300] = 8.95  # 177 s after: the hold's, before its last 200 s
+    for k in range(450, 460):  # 10 of the last 200 samples outside ±0.3: 95 % held
+        ph[k] = 8.85
+    (step,) = step_metrics(t, ph, sp, dt)
+    assert step["overshoot_ph"] == pytest.approx(0.45)
+    assert step["transient_overshoot_ph"] == pytest.approx(0.12)
+    assert step["hold_window_s"] == [400.0, 600.0]
+    assert step["hold_in_band_pct"] == pytest.approx(95.0)
+    (never,) = step_metrics(t, [7.0] * 600, sp, dt)
+    assert never["transient_overshoot_ph"] is None and never["hold_in_band_pct"] == 0.0
+
+
+def test_hold_windows() -> None:
+    t = [float(k) for k in range(100)]
+    sp = [7.0] * 100
+    ph = [7.0] * 50 + [7.3] * 10 + [7.0] * 40
+    h = hold_metrics(t, ph, sp, (40.0, 80.0), 0.2)
+    assert h == {"window_s": [40.0, 80.0], "in_band_pct": 75.0, "max_abs_dev_ph": pytest.approx(0.3)}
+    assert hold_metrics(t, ph, sp, (200.0, 300.0), 0.2)["in_band_pct"] is None
 
 
 # -- the control issue's targets, each on its own plant ---------------------------------------------------------------

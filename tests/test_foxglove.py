@@ -186,8 +186,9 @@ def _raw(log: Path) -> Iterator[tuple[str, str, bytes, int, int]]:
 
 def test_every_log_time_is_in_the_runs_wall_clock_window(run: Run) -> None:
     """Real time: inside the wall-clock window of the process. Lockstep: from the run's wall-clock start on, at
-    most the plant time the run covered later (plant time runs faster than the wall clock)."""
-    late = run.wall_end_ns if run.clock == "realtime" else run.wall_start_ns + round((run.duration_s + 1) * 1e9)
+    most the plant time the run covered after its wall-clock end (plant time runs faster than the wall clock; its
+    base is the clock's start, some time within the window, later on a loaded machine)."""
+    late = run.wall_end_ns if run.clock == "realtime" else run.wall_end_ns + round(run.duration_s * 1e9)
     topics: set[str] = set()
     for topic, _, _, log_time, publish_time in _raw(run.log):
         assert run.wall_start_ns <= log_time <= max(late, run.wall_end_ns), (topic, log_time)

@@ -28,7 +28,7 @@ from plant_emulator.tools.titrate import lab_csv, pilot_streams, run_lab
 from .conftest import ROOT
 
 DOCS = ROOT / "docs" / "plants"
-PLANTS = ("pilot", "pilot-ideal", "henson-seborg")
+PLANTS = ("pilot", "pilot-ideal", "henson-seborg", "acetic", "phosphate", "unbuffered")
 
 
 def read_csv(text: str) -> tuple[list[str], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -174,3 +174,22 @@ def test_the_cli_on_stdout_with_options() -> None:
         check=False,
     )
     assert bad.returncode == 2 and "base's own pH" in bad.stderr
+
+
+def test_another_batch_with_set() -> None:
+    """``--set``: a sample of another batch than the plant file's; the record says which."""
+
+    def run(*extra: str) -> subprocess.CompletedProcess[str]:
+        cmd = [sys.executable, "-m", "plant_emulator.cli", "titrate", "--lab", "--plant", "acetic", *extra]
+        return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
+
+    done = run("--set", "acid_line.feed_concentration_mol_l=0.12")
+    assert done.returncode == 0, done.stderr
+    comments, v, ph = read_csv(done.stdout)
+    assert "# plant file overridden: acid_line.feed_concentration_mol_l=0.12" in comments
+    assert "# sample: 100 ml of the acid feed, ch3cooh 0.12 mol/L, hcl 0.012 mol/L" in comments
+    _, v0, ph0 = read_csv((DOCS / "lab-titration-acetic.csv").read_text(encoding="utf-8"))
+    # 20 % more acid takes 20 % more base to the same pH (the equivalence point: 110 ml → 132 ml of 0.10 M NaOH)
+    assert float(np.interp(9.0, ph, v)) == pytest.approx(1.2 * float(np.interp(9.0, ph0, v0)), rel=0.01)
+    bad = run("--set", "acid_line.no_such_key=1")
+    assert bad.returncode == 2 and "no_such_key" in bad.stderr

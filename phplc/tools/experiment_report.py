@@ -64,11 +64,24 @@ def percent_within(values: Sequence[float], centres: Sequence[float], band: floa
     return 100.0 * sum(abs(v - c) <= band for v, c in zip(values, centres, strict=True)) / len(values)
 
 
+TRANSIENT_S = 90.0
+"""The transient's overshoot is the largest excursion past the new setpoint within this long of first reaching
+90 % of the step: later excursions belong to the hold, scored on their own (the control issue's square wave)."""
+
+
 def step_metrics(
-    t: Sequence[float], ph: Sequence[float], sp: Sequence[float], dt: float, band: float = 0.2
+    t: Sequence[float],
+    ph: Sequence[float],
+    sp: Sequence[float],
+    dt: float,
+    band: float = 0.2,
+    *,
+    hold_band: float = 0.3,
+    hold_last_s: float = 200.0,
 ) -> list[dict[str, Any]]:
-    """One entry per setpoint change: rise (10→90 %), settling into ±``band`` for good, overshoot, IAE of the
-    segment (up to the next change)."""
+    """One entry per setpoint change: rise (10→90 %), settling into ±``band`` for good, overshoot (over the whole
+    segment up to the next change, and the transient's alone: within ``TRANSIENT_S`` of reaching 90 %), the hold
+    (percent of the segment's last ``hold_last_s`` within ±``hold_band``), IAE of the segment."""
     changes = [i for i in range(1, len(sp)) if sp[i] != sp[i - 1]]
     out = []
     for n, i in enumerate(changes):
@@ -86,6 +99,13 @@ def step_metrics(
                 t90 = tk
                 break
         overshoot = max(0.0, max(direction * (pk - target) for pk in seg_ph))
+        transient = None
+        if t90 is not None:
+            transient = max(
+                0.0,
+                max(direction * (pk - target) for tk, pk in zip(seg_t, seg_ph, strict=True) if tk <= t90 + TRANSIENT_S),
+            )
+        tail = [pk for tk, pk in zip(seg_t, seg_ph, strict=True) if tk >= seg_t[-1] + dt - hold_last_s]
         out.append(
             {
                 "at_s": t[i],
@@ -95,10 +115,27 @@ def step_metrics(
                 "reach_90_s": None if t90 is None else t90 - t[i],
                 "settle_time_s": within_for_good(seg_t, [pk - target for pk in seg_ph], band, t[i], dt),
                 "overshoot_ph": overshoot,
+                "transient_overshoot_ph": transient,
+                "hold_window_s": [seg_t[-1] + dt - hold_last_s, seg_t[-1] + dt],
+                "hold_in_band_pct": percent_within(tail, [target] * len(tail), hold_band),
                 "iae": sum(abs(pk - target) for pk in seg_ph) * dt,
             }
         )
     return out
+
+
+def hold_metrics(
+    t: Sequence[float], ph: Sequence[float], sp: Sequence[float], window: tuple[float, float], band: float
+) -> dict[str, Any]:
+    """A hold window ``[lo, hi)`` of plant time: the percent of its samples within ±``band`` of the setpoint, and
+    the largest deviation (None for a window the run did not reach)."""
+    lo, hi = window
+    idx = [k for k, tk in enumerate(t) if lo <= tk < hi]
+    return {
+        "window_s": [lo, hi],
+        "in_band_pct": percent_within([ph[k] for k in idx], [sp[k] for k in idx], band),
+        "max_abs_dev_ph": max((abs(ph[k] - sp[k]) for k in idx), default=None),
+    }
 
 
 def disturbance_metrics(
@@ -167,7 +204,10 @@ def run_metrics(run: VariantRun, scenario: Scenario, disturbance_times: Sequence
         "mean_ph": sum(w_ph) / len(w_ph) if w_ph else None,
         "abs_mean_error_ph": abs(sum(w_ph) - sum(w_sp)) / len(w_ph) if w_ph else None,
         "failsafe_scans": sum(1 for s in scans if s["mode"] == "failsafe"),
-        "steps": step_metrics(t, ph, sp, dt, scenario.settle_band_ph),
+        "steps": step_metrics(
+            t, ph, sp, dt, scenario.settle_band_ph, hold_band=scenario.hold_band_ph, hold_last_s=scenario.hold_last_s
+        ),
+        "holds": [hold_metrics(t, ph, sp, lo_hi, scenario.settle_band_ph) for lo_hi in scenario.holds_s],
         "disturbances": disturbance_metrics(t, ph, sp, dt, disturbance_times, scenario.recovery_band),
         "log": run.log.name,
     }
@@ -308,7 +348,7 @@ def _variant_tables(
     """One markdown table per variant of its ``key`` entries (steps, disturbances); none for a variant without."""
     lines: list[str] = []
     for name, m in metrics.items():
-        if name == "ratios" or not m[key]:
+        if name == "ratios" or not m.get(key):
             continue
         lines += ["", f"### {title}, {name}", "", f"| {' | '.join(header)} |", "|" + "---|" * len(header)]
         lines += [f"| {' | '.join(cells(entry))} |" for entry in m[key]]
@@ -367,13 +407,40 @@ def report(
         metrics,
         "steps",
         "Setpoint steps",
-        ["at s", "from", "to", "rise s", f"settle ±{band:g} s", "overshoot", "IAE"],
+        [
+            "at s",
+            "from",
+            "to",
+            "rise s",
+            f"settle ±{band:g} s",
+            "overshoot",
+            f"transient overshoot ({TRANSIENT_S:g} s)",
+            f"last {scenario.hold_last_s:g} s in ±{scenario.hold_band_ph:g} %",
+            "IAE",
+        ],
         lambda st: [
             f"{st['at_s']:.0f}",
             f"{st['from_ph']:.2f}",
             f"{st['to_ph']:.1f}",
-            *(fmt(st[k]) for k in ("rise_time_s", "settle_time_s", "overshoot_ph", "iae")),
+            *(
+                fmt(st.get(k))
+                for k in (
+                    "rise_time_s",
+                    "settle_time_s",
+                    "overshoot_ph",
+                    "transient_overshoot_ph",
+                    "hold_in_band_pct",
+                    "iae",
+                )
+            ),
         ],
+    )
+    lines += _variant_tables(
+        metrics,
+        "holds",
+        "Holds",
+        ["window s", f"in ±{band:g} %", "max dev pH"],
+        lambda h: [f"{h['window_s'][0]:g}–{h['window_s'][1]:g}", fmt(h["in_band_pct"]), fmt(h["max_abs_dev_ph"])],
     )
     lines += _variant_tables(
         metrics,

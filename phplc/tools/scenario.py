@@ -72,6 +72,11 @@ class Scenario(_Model):
     window_s: tuple[float, float] | None = Field(
         None, description="plant-time window of the time-in-band fractions and the mean (default: the whole run)"
     )
+    holds_s: list[tuple[float, float]] = Field(
+        default_factory=list, description="plant-time windows [from, to) each scored for time within ±settle band"
+    )
+    hold_band_ph: float = Field(0.3, gt=0, description="a setpoint plateau's hold: within ±this over its end")
+    hold_last_s: float = Field(200.0, gt=0, description="a setpoint plateau's hold: its last this many seconds")
     controller: dict[str, Any] = Field(default_factory=dict, description="controller config overrides (merged)")
     variants: list[Variant] = Field(default_factory=lambda: [Variant(name="hybrid")], min_length=1)
     targets: list[Target] = Field(default_factory=list)
