@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup lock test-newest run test test-fast lint typecheck check bench bench-smoke ph7-study control-study hold-study feed-step-bound experiments clean
+.PHONY: setup lock test-newest run test test-fast lint typecheck check bench bench-smoke ph7-study control-study hold-study feed-step-bound questions-study commissioned experiments clean
 
 # Everything from the hashed lock (requirements.lock: pip itself, the build backend, every runtime and dev
 # dependency, exact versions), then the project alone with --no-deps: nothing is resolved on a new box.
@@ -93,14 +93,43 @@ hold-study: $(STAMP)
 feed-step-bound: $(STAMP)
 	$(BIN)/python bench/feed_step_bound.py
 
+## The control issue's three questions (feedforward against the oracle, valve travel against fuzzy-only, and what
+## half the flow loops' gains cost), each scenario of bench/studies/ on one seed: bench/questions-study.json.
+questions-study: $(STAMP)
+	$(BIN)/python bench/questions_study.py
+
 ## Every scenario of config/experiments/ at full length, each on its own plant: reports, metrics and plots into
 ## docs/experiments/<plant>/<name>.{md,json,png}, and the table of every target in docs/experiments/README.md.
+## Then the commissioned set (issue 21): on every plant of config/commissioned/ (make commissioned wrote them),
+## experiment 1 and the hour of feed steps on its own commissioned config, experiment 1 on the configs commissioned
+## from another batch's curve, and every pilot experiment on the commissioned pilot (docs/experiments/pilot-commissioned/).
 EXPERIMENTS := $(basename $(notdir $(wildcard config/experiments/*.toml)))
+PILOT_EXPERIMENTS := step square compare disturbance soak
+COMMISSIONED_PLANTS := pilot acetic phosphate unbuffered
 experiments: $(STAMP)
 	for e in $(EXPERIMENTS); do \
 	  $(BIN)/phplc experiment $$e --out build/experiments/$$e --publish docs/experiments || exit 1; \
 	done
+	for p in $(COMMISSIONED_PLANTS); do \
+	  for e in step soak; do \
+	    $(BIN)/phplc experiment commissioned/$$e --plant $$p --config config/commissioned/$$p.toml \
+	      --out build/experiments/commissioned-$$p-$$e --publish docs/experiments || exit 1; \
+	  done; \
+	  for b in stronger weaker; do \
+	    $(BIN)/phplc experiment commissioned/batch-$$b --plant $$p --config config/commissioned/$$p-batch-$$b.toml \
+	      --out build/experiments/commissioned-$$p-batch-$$b --publish docs/experiments || exit 1; \
+	  done; \
+	done
+	for e in $(PILOT_EXPERIMENTS); do \
+	  $(BIN)/phplc experiment $$e --config config/commissioned/pilot.toml --label pilot-commissioned \
+	    --out build/experiments/pilot-commissioned-$$e --publish docs/experiments || exit 1; \
+	done
 	$(BIN)/phplc experiment --index docs/experiments
+
+## Commission the pilot and the plants of issue 21 with `phplc commission` alone, from their lab titrations (and
+## from another batch's, ±20 % acid), over Modbus TCP against the emulator: config/commissioned/*.toml.
+commissioned: $(STAMP)
+	$(BIN)/python bench/commissioned.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -262,6 +262,12 @@ def test_publish_and_index(tmp_path: Path) -> None:
     assert "| henson-seborg | [demo](henson-seborg/demo.md) | b large | >= 90 | 80 | **no** (by 10) |" in index
     assert "1 of 2 targets met." in index
     assert index == write_index(docs).read_text()  # generated: the same again
+    (out / "metrics.json").write_text(json.dumps({**doc, "label": "henson-seborg-commissioned"}))
+    assert publish(out, docs) == docs / "henson-seborg-commissioned" / "demo.md"  # a labelled run: its own folder
+    assert (
+        "| henson-seborg-commissioned | [demo](henson-seborg-commissioned/demo.md) | b large |"
+        in write_index(docs).read_text()
+    )
 
 
 # -- the metrics on synthetic series ----------------------------------------------------------------------------------

@@ -34,7 +34,11 @@ def add_parser(sub: Any, help_line: str) -> None:
         "--config", help="base controller config (default: the plant's, e.g. config/emulator.toml for pilot)"
     )
     p.add_argument(
-        "--publish", metavar="DOCS", help="also copy the report, metrics and plot to DOCS/<plant>/<name>.{md,json,png}"
+        "--publish", metavar="DOCS", help="also copy the report, metrics and plot to DOCS/<label>/<name>.{md,json,png}"
+    )
+    p.add_argument(
+        "--label",
+        help="the run's name in the published folders and the index (default: the plant's), e.g. pilot-commissioned",
     )
     p.add_argument(
         "--index",
@@ -68,6 +72,7 @@ def _cmd(args: argparse.Namespace) -> int:
             short=args.short,
             base_config=Path(args.config) if args.config else None,
             plant=args.plant,
+            label=args.label,
             progress=True,
         )
     except ConfigError as exc:

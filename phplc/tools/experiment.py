@@ -98,9 +98,11 @@ def run_experiment(
     base_config: Path | None = None,
     progress: bool = False,
     plant: str | None = None,
+    label: str | None = None,
 ) -> dict[str, Any]:
     """Run every variant on ``plant`` (a shipped plant's name or a plant file; default: the scenario's), score,
-    write the outputs; ``progress``: a bar on stderr if it is a terminal."""
+    write the outputs; ``label``: the run's name where it is published (default: the plant's); ``progress``: a bar
+    on stderr if it is a terminal."""
     scenario, path = load_scenario(name)
     plant = plant or scenario.plant
     duration = scenario.short_duration_s if short and scenario.short_duration_s else scenario.duration_s
@@ -150,6 +152,7 @@ def run_experiment(
     doc = {
         "experiment": scenario.name,
         "plant": plant,
+        "label": label or plant_label(plant),
         "seed": seed,
         "config": base_path.name,
         "duration_s": duration,
@@ -164,9 +167,17 @@ def run_experiment(
     title = f"{scenario.name} ({plant_label(plant)}): {scenario.description}"
     acid_written = base.bindings.acid_valve is not None
     plot(runs, out / "plot.png", title, units, acid_written=acid_written)
-    text = report(scenario, metrics, results, short, plant, acid_written)
+    text = report(scenario, metrics, results, short, plant, acid_written, config=_shown(base_path))
     (out / "report.md").write_text(text, encoding="utf-8")
     return doc
+
+
+def _shown(path: Path) -> str:
+    """A config's path as the report shows it: relative to the working directory when under it."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def _none(obj: object) -> None:

@@ -362,9 +362,12 @@ def report(
     short: bool,
     plant: str,
     acid_written: bool = True,
+    config: str = "",
 ) -> str:
     band, rband = scenario.settle_band_ph, scenario.recovery_band
     lines = [f"# Experiment `{scenario.name}` on `{plant}`", "", scenario.description, ""]
+    if config:
+        lines += [f"Controller config: `{config}`.", ""]
     if short:
         lines += ["*Shortened run (CI): durations and times differ from the full experiment.*", ""]
     if scenario.paper:
@@ -458,7 +461,8 @@ def report(
     else:
         lines.append(
             "The emulator is calibrated only from the plant's published facts (docs/plant-model.md) and the "
-            "controller config is the one shipped for this plant; neither was tuned to meet these targets."
+            "controller config is the one shipped for this plant or written by `phplc commission`; neither was "
+            "tuned to meet these targets."
         )
         if plant == "pilot":
             lines[-1] += (
@@ -486,9 +490,10 @@ def plant_label(plant: str) -> str:
 
 
 def publish(out: Path, docs: Path) -> Path:
-    """Copy one run's report, metrics and plot from ``out`` to ``docs/<plant>/<name>.{md,json,png}``."""
+    """Copy one run's report, metrics and plot from ``out`` to ``docs/<label>/<name>.{md,json,png}`` (the label: the
+    plant's unless the run was given one)."""
     doc = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
-    name, folder = doc["experiment"], docs / plant_label(doc["plant"])
+    name, folder = doc["experiment"], docs / str(doc.get("label", plant_label(doc["plant"])))
     folder.mkdir(parents=True, exist_ok=True)
     text = (out / "report.md").read_text(encoding="utf-8").replace("](plot.png)", f"]({name}.png)")
     (folder / f"{name}.md").write_text(text, encoding="utf-8")
@@ -517,8 +522,9 @@ def write_index(docs: Path) -> Path:
             total += 1
             met += r["met"] is True
             absent += r["met"] is None
+            label = doc.get("label", plant_label(doc["plant"]))
             lines.append(
-                f"| {plant_label(doc['plant'])} | {link}{short} | {cell(r['label'])} | {r['op']} {r['value']:g} | "
+                f"| {label} | {link}{short} | {cell(r['label'])} | {r['op']} {r['value']:g} | "
                 f"{fmt(r['measured'])} | {fmt_met(r)} |"
             )
     lines += ["", f"{met} of {total} targets met" + (f", {absent} not in their run." if absent else "."), ""]
