@@ -266,6 +266,33 @@ class MetricsConfig(Model):
     port: int = Field(9712, ge=0, le=65535, description="TCP port (0: any free port)")
 
 
+OpcUaPolicy = Literal["Basic256Sha256", "Aes128Sha256RsaOaep", "Aes256Sha256RsaPss", "None"]
+
+
+class OpcUaConfig(Model):
+    """``[opcua]``: the OPC UA server (phplc/ops/opcua.py; docs/opcua.md). Off by default; needs ``phplc[opcua]``.
+
+    Secure by default: signed and encrypted endpoints only, no anonymous login, users from a file of salted
+    password hashes or certificate fingerprints (never in this file), client certificates checked against a trust
+    directory."""
+
+    enabled: bool = False
+    host: str = Field("127.0.0.1", description="bind address (loopback unless a SCADA on another host needs it)")
+    port: int = Field(4840, ge=0, le=65535, description="TCP port (0: any free port)")
+    security_policies: list[OpcUaPolicy] = Field(
+        ["Basic256Sha256", "Aes128Sha256RsaOaep", "Aes256Sha256RsaPss"],
+        min_length=1,
+        description="endpoints offered, each Sign & Encrypt; 'None' adds an unsecured endpoint (trusted networks)",
+    )
+    allow_anonymous: bool = Field(False, description="anonymous sessions, read-only")
+    state_dir: str | None = Field(
+        None, description="the server certificate, trusted/, crl/, rejected/ (None: <log directory>/opcua)"
+    )
+    users_file: str | None = Field(None, description="users (`phplc opcua-user add`); None: <state_dir>/users.json")
+    trust_dir: str | None = Field(None, description="trusted client certificates (DER/PEM); None: <state_dir>/trusted")
+    application_uri: str | None = Field(None, description="None: urn:phplc:<plant name>")
+
+
 class OscillationConfig(Model):
     """``[oscillation]``: Hägglund's limit-cycle detector on the pH error and the gain back-off it drives
     (phplc/control/oscillation.py; docs/strategy.md, "Limit cycles"). Off by default."""
@@ -333,6 +360,7 @@ class Config(Model):
     operator: OperatorConfig = OperatorConfig()
     metrics: MetricsConfig = MetricsConfig()
     oscillation: OscillationConfig = OscillationConfig()
+    opcua: OpcUaConfig = OpcUaConfig()
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Config:

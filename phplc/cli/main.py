@@ -166,6 +166,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     from .autotune import add_parser as add_autotune_parser
 
     add_autotune_parser(sub)
+
+    from .opcua import add_parser as add_opcua_parser
+
+    add_opcua_parser(sub)
     return parser
 
 

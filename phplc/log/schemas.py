@@ -154,6 +154,8 @@ EVENT_SCHEMA: Final[dict[str, Any]] = {
         "acid_valve_manual": _NUM,
         "base_valve_manual": _NUM,
         "mode_request": {"type": "string", "enum": ["auto", "manual", "reset"]},
+        "via": {"type": "string", "description": "operator_write: the interface, when not Modbus (opcua)"},
+        "user": {"type": "string", "description": "operator_write via OPC UA: the session's user"},
         "version": _STR,
         "config_sha256": _STR,
         "strategy": _STR,

@@ -217,6 +217,54 @@ def holding_values(rec: Mapping[str, Any]) -> dict[str, float]:
     }
 
 
+class RequestRefused(Exception):
+    """An operator request that must not take effect. ``state``: refused in this mode (a manual output outside
+    MANUAL, a reset outside FAILSAFE), else a value out of its range."""
+
+    def __init__(self, reason: str, *, state: bool = False) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.state = state
+
+
+def check_request(cfg: Config, new: Mapping[str, float], mode: Mode) -> None:
+    """The validation of one operator request, whichever interface it came from (Modbus, OPC UA): ``new`` maps
+    holding-register names (setpoint, mode_request, acid_valve_manual, base_valve_manual) to values; ``mode`` is
+    the mode in force. Raises ``RequestRefused``."""
+    sp = cfg.setpoint
+    if "setpoint" in new:
+        v = new["setpoint"]
+        if not (math.isfinite(v) and sp.min <= v <= sp.max):
+            raise RequestRefused(f"setpoint {v} outside {sp.min}–{sp.max} pH")
+    request = new.get("mode_request")
+    if request is not None:
+        if request not in (REQUEST_AUTO, REQUEST_MANUAL, REQUEST_RESET):
+            raise RequestRefused(f"mode_request {request:g}: 1 auto, 2 manual, 3 reset")
+        if request == REQUEST_RESET and mode is not Mode.FAILSAFE:
+            raise RequestRefused(f"failsafe reset requested in {mode.value}", state=True)
+    manual_after = mode is Mode.MANUAL or (request == REQUEST_MANUAL and mode is Mode.AUTO)
+    for name in ("acid_valve_manual", "base_valve_manual"):
+        if name in new:
+            v = new[name]
+            if not manual_after:
+                raise RequestRefused(f"{name}: manual outputs only in MANUAL, not {mode}", state=True)
+            if not (math.isfinite(v) and 0.0 <= v <= 100.0):
+                raise RequestRefused(f"{name} {v} outside 0–100 %")
+
+
+def post_request(engine: ScanEngine, new: Mapping[str, float], rec: Mapping[str, Any], **context: Any) -> None:
+    """Post an accepted request to the scan's inbox and record it as an ``operator_write`` event (``context``:
+    who sent it, e.g. ``via="opcua", user=NAME``)."""
+    request = new.get("mode_request")
+    mode = None if request is None else Mode.MANUAL if request == REQUEST_MANUAL else Mode.AUTO
+    manual = {line: new[f"{line}_manual"] for line in ("acid_valve", "base_valve") if f"{line}_manual" in new}
+    engine.inbox.post(setpoint=new.get("setpoint"), mode=mode, **manual)
+    fields: dict[str, Any] = {k: v for k, v in new.items() if k != "mode_request"}
+    if request is not None:
+        fields["mode_request"] = {REQUEST_AUTO: "auto", REQUEST_MANUAL: "manual", REQUEST_RESET: "reset"}[int(request)]
+    engine.event(float(rec["t"]), "operator_write", mode=rec["mode"], **fields, **context)
+
+
 @dataclass
 class OperatorCounters:
     reads: int = 0
@@ -292,40 +340,15 @@ class OperatorInterface:
             if not touched or touched[-1] is not reg:
                 touched.append(reg)
         new = {r.name: r.decode(values[r.address - address : r.address - address + r.count]) for r in touched}
-        mode = Mode(rec["mode"])
-        sp = self.cfg.setpoint
-        if "setpoint" in new:
-            v = new["setpoint"]
-            if not (math.isfinite(v) and sp.min <= v <= sp.max):
-                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"setpoint {v} outside {sp.min}–{sp.max} pH")
-        request = new.get("mode_request")
-        if request is not None:
-            if request not in (REQUEST_AUTO, REQUEST_MANUAL, REQUEST_RESET):
-                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"mode_request {request:g}: 1 auto, 2 manual, 3 reset")
-            if request == REQUEST_RESET and mode is not Mode.FAILSAFE:
-                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"failsafe reset requested in {mode.value}")
-        manual_after = mode is Mode.MANUAL or (request == REQUEST_MANUAL and mode is Mode.AUTO)
-        for name in ("acid_valve_manual", "base_valve_manual"):
-            if name in new:
-                v = new[name]
-                if not manual_after:
-                    raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"{name}: manual outputs only in MANUAL, not {mode}")
-                if not (math.isfinite(v) and 0.0 <= v <= 100.0):
-                    raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"{name} {v} outside 0–100 %")
+        try:
+            check_request(self.cfg, new, Mode(rec["mode"]))
+        except RequestRefused as exc:
+            raise WriteRejected(ExcCodes.ILLEGAL_VALUE, exc.reason) from None
         return new
 
     def apply(self, new: Mapping[str, float], rec: Mapping[str, Any]) -> None:
         """Post an accepted write to the scan's inbox and record it."""
-        request = new.get("mode_request")
-        mode = None if request is None else Mode.MANUAL if request == REQUEST_MANUAL else Mode.AUTO
-        manual = {line: new[f"{line}_manual"] for line in ("acid_valve", "base_valve") if f"{line}_manual" in new}
-        self.engine.inbox.post(setpoint=new.get("setpoint"), mode=mode, **manual)
-        fields: dict[str, Any] = {k: v for k, v in new.items() if k != "mode_request"}
-        if request is not None:
-            fields["mode_request"] = {REQUEST_AUTO: "auto", REQUEST_MANUAL: "manual", REQUEST_RESET: "reset"}[
-                int(request)
-            ]
-        self.engine.event(float(rec["t"]), "operator_write", mode=rec["mode"], **fields)
+        post_request(self.engine, new, rec)
 
     # -- Modbus device --------------------------------------------------------------------------------------------
     def register_device(self) -> RegisterDevice:

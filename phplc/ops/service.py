@@ -9,7 +9,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import structlog
 
@@ -26,6 +26,9 @@ from .logsetup import MirrorToRecorder
 from .metrics import MetricsExporter
 from .notify import Notifier, ScanNotifier
 from .operator import OperatorInterface
+
+if TYPE_CHECKING:
+    from .opcua import OpcUaServer
 
 
 @dataclass
@@ -64,6 +67,7 @@ class Service:
         self.notifier = Notifier.from_env()  # no-op unless systemd (or a test) set $NOTIFY_SOCKET
         self.operator: OperatorInterface | None = None
         self.metrics: MetricsExporter | None = None
+        self.opcua: OpcUaServer | None = None
 
     def start(self) -> ScanEngine:
         cfg = self.cfg
@@ -114,6 +118,14 @@ class Service:
             engine.listeners.append(self.metrics.update)
             port = self.metrics.start()
             engine.event(0.0, "metrics_listening", host=cfg.metrics.host, port=port)
+        if cfg.opcua.enabled:  # asyncua is an optional extra: imported only when enabled
+            from .opcua import OpcUaServer
+
+            state = Path(cfg.opcua.state_dir) if cfg.opcua.state_dir else self.log_dir / "opcua"
+            self.opcua = OpcUaServer(cfg, engine, state_dir=state)
+            engine.listeners.append(self.opcua.publish)
+            port = self.opcua.start()
+            engine.event(0.0, "opcua_listening", host=cfg.opcua.host, port=port)
 
     def _open_recorder(self) -> Recorder:
         prefix = self.cfg.plant.name
@@ -164,6 +176,8 @@ class Service:
         try:
             if self.operator is not None:  # no operator request may arrive once the safe outputs are written
                 self.operator.stop()
+            if self.opcua is not None:
+                self.opcua.stop()
         except Exception as exc:
             self.log.error("shutdown_error", error=str(exc))
         try:

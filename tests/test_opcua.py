@@ -1,0 +1,532 @@
+"""The OPC UA server over real TCP: asyncua's client against the service (the code path of ``phplc run``) on the
+emulator in lockstep, with encrypted sessions, users of a real users file and certificates made here."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+asyncua = pytest.importorskip("asyncua")
+
+from asyncua import Client, ua  # noqa: E402
+from asyncua.crypto import cert_gen  # noqa: E402
+from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256  # noqa: E402
+from cryptography import x509  # noqa: E402
+from cryptography.hazmat.primitives.serialization import Encoding  # noqa: E402
+from cryptography.x509.oid import ExtendedKeyUsageOID  # noqa: E402
+
+from phplc.log.reader import iter_messages  # noqa: E402
+from phplc.ops.opcua import OpcUaMissing, require_asyncua  # noqa: E402
+from phplc.ops.opcua_security import add_user, ensure_server_certificate, read_users  # noqa: E402
+from phplc.ops.service import Service  # noqa: E402
+from plant_emulator.plants.faults import SensorFault  # noqa: E402
+
+from .conftest import ROOT, EmulatorFactory  # noqa: E402
+from .test_fault_tolerance import FaultRegisters, rig_config  # noqa: E402
+
+CLIENT_URI = "urn:phplc:test-client"
+OPERATOR, VIEWER, PASSWORD = "op", "viewer", "correct horse battery"
+
+
+@dataclass(frozen=True)
+class Credential:
+    cert: Path
+    key: Path
+    der: bytes
+
+
+def _credential(where: Path, name: str, uri: str) -> Credential:
+    key = cert_gen.generate_private_key()
+    cert = cert_gen.generate_self_signed_app_certificate(
+        key,
+        name,
+        {},
+        [x509.UniformResourceIdentifier(uri), x509.DNSName(socket.gethostname())],
+        extended=[ExtendedKeyUsageOID.CLIENT_AUTH],
+    )
+    der = cert.public_bytes(Encoding.DER)
+    (where / f"{name}.der").write_bytes(der)
+    (where / f"{name}.pem").write_bytes(cert_gen.dump_private_key_as_pem(key))
+    return Credential(where / f"{name}.der", where / f"{name}.pem", der)
+
+
+@pytest.fixture(scope="session")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """RSA keys take a while: the clients' certificates and the server's, made once for the session."""
+    d = tmp_path_factory.mktemp("pki")
+    server_state = d / "server"
+    ensure_server_certificate(server_state, "urn:phplc:pilot", "phplc pilot")
+    return {
+        "trusted": _credential(d, "trusted-client", CLIENT_URI),
+        "untrusted": _credential(d, "untrusted-client", CLIENT_URI),
+        "user": _credential(d, "user-cert", "urn:phplc:user"),
+        "server_state": server_state,
+    }
+
+
+@dataclass
+class Rig:
+    svc: Service
+    records: list[dict[str, Any]] = field(default_factory=list)
+    state: Path = Path()
+    stopped: bool = False
+
+    @property
+    def port(self) -> int:
+        assert self.svc.opcua is not None
+        return self.svc.opcua.port
+
+    def scan(self, n: int = 1) -> dict[str, Any]:
+        assert self.svc.engine is not None
+        for _ in range(n):
+            self.svc.engine.scan_once()
+        return self.records[-1]
+
+    def stop(self) -> Any:
+        self.stopped = True
+        return self.svc.stop()
+
+    def wait_served(self, scan: int, timeout_s: float = 10.0) -> None:
+        """Until the server has written the record of ``scan`` into its nodes."""
+        opcua = self.svc.opcua
+        assert opcua is not None
+        deadline = time.monotonic() + timeout_s
+        while opcua.updates == 0 or opcua._rec is None or opcua._pending or self.records[-1]["scan"] != scan:
+            assert time.monotonic() < deadline, "the server did not take the record"
+            time.sleep(0.005)
+        time.sleep(0.02)  # its update of the nodes runs right after it takes the record
+
+
+def make_rig(make_emulator: EmulatorFactory, tmp_path: Path, pki: dict[str, Any], **opcua: Any) -> Rig:
+    emu = make_emulator(lockstep=True, seed=21)
+    state = tmp_path / "opcua"
+    shutil.copytree(pki["server_state"], state)
+    (state / "trusted").mkdir()
+    shutil.copy(pki["trusted"].cert, state / "trusted" / "client.der")
+    users = state / "users.json"
+    add_user(users, OPERATOR, "operator", password=PASSWORD)
+    add_user(users, VIEWER, "read-only", password=PASSWORD)
+    add_user(users, "certuser", "operator", certificate_der=pki["user"].der)
+    cfg = rig_config(
+        emu.port,
+        tmp_path,
+        timeout_s=0.5,
+        stale_scans={"ph": 10},
+        opcua={"enabled": True, "port": 0, "state_dir": str(state), **opcua},
+    )
+    svc = Service(cfg)
+    engine = svc.start()
+    rig = Rig(svc, state=state)
+    engine.on_scan = rig.records.append
+    return rig
+
+
+@pytest.fixture
+def rig(make_emulator: EmulatorFactory, tmp_path: Path, pki: dict[str, Any]) -> Iterator[Rig]:
+    r = make_rig(make_emulator, tmp_path, pki)
+    yield r
+    if not r.stopped:
+        r.stop()
+
+
+async def connect(
+    port: int,
+    pki: dict[str, Any],
+    *,
+    user: str | None = OPERATOR,
+    password: str = PASSWORD,
+    cert: str = "trusted",
+    user_cert: bool = False,
+) -> Client:
+    c = Client(f"opc.tcp://127.0.0.1:{port}/phplc/", timeout=10)
+    c.application_uri = CLIENT_URI
+    cred = pki[cert]
+    await c.set_security(SecurityPolicyBasic256Sha256, str(cred.cert), str(cred.key))
+    if user_cert:
+        await c.load_client_certificate(str(pki["user"].cert))
+        await c.load_private_key(str(pki["user"].key))
+    elif user is not None:
+        c.set_user(user)
+        c.set_password(password)
+    await c.connect()
+    return c
+
+
+def run(coro: Any) -> Any:
+    return asyncio.run(asyncio.wait_for(coro, 120))
+
+
+def node(c: Client, path: str) -> Any:
+    return c.get_node(ua.NodeId(f"pilot.{path}", 2))
+
+
+# -- the address space ------------------------------------------------------------------------------------------
+def test_browse_and_read_ph_with_units_range_timestamp(rig: Rig, pki: dict[str, Any]) -> None:
+    rec = rig.scan(5)
+    rig.wait_served(4)
+    opcua = rig.svc.opcua
+    assert opcua is not None and rig.svc.engine is not None
+
+    async def body() -> None:
+        c = await connect(rig.port, pki)
+        try:
+            ns = await c.get_namespace_index("urn:phplc:opcua")
+            plant = await c.nodes.objects.get_child([f"{ns}:pilot"])
+            folders = {(await n.read_browse_name()).Name for n in await plant.get_children()}
+            assert {"Tags", "Control", "Status", "Alarms", "strategy", "scan_period_s"} <= folders
+            tags = await plant.get_child([f"{ns}:Tags"])
+            names = [(await n.read_browse_name()).Name for n in await tags.get_children()]
+            assert names == list(rig.svc.cfg.bindings.inputs())  # every bound tag, in role order
+            ph = await tags.get_child([f"{ns}:ph"])
+            assert (await ph.read_type_definition()) == ua.NodeId(ua.ObjectIds.AnalogItemType)
+            dv = await ph.read_data_value()
+            assert dv.StatusCode.is_good() and dv.Value.Value == rec["x"]["ph"]  # float64: exact
+            want_ts = rig.svc.engine.log_time_ns(rec["t"]) / 1e9
+            assert abs(dv.SourceTimestamp.timestamp() - want_ts) < 1e-5
+            eu = await (await ph.get_child(["0:EngineeringUnits"])).read_value()
+            assert eu.DisplayName.Text == "pH" and eu.UnitId == int.from_bytes(b"Q30", "big")
+            rng = await (await ph.get_child(["0:EURange"])).read_value()
+            assert (rng.Low, rng.High) == (0.0, 14.0)
+            flow = await (await tags.get_child([f"{ns}:acid_flow"])).get_child(["0:EngineeringUnits"])
+            assert (await flow.read_value()).DisplayName.Text == "L/min"
+            assert await node(c, "Control.mode").read_value() == "auto"
+            assert await node(c, "Control.setpoint").read_value() == rec["sp_target"]
+            assert await node(c, "Control.base_valve").read_value() == rec["base_valve"]
+            assert await node(c, "Status.scan_number").read_value() == 4
+            assert await node(c, "Status.comm_ok").read_value() is True
+            assert await node(c, "Status.exec_p99").read_value() > 0
+            assert await node(c, "Alarms.active").read_value() == rec["alarms"]
+        finally:
+            await c.disconnect()
+
+    run(body())
+
+
+def test_status_follows_the_tag_quality(rig: Rig, pki: dict[str, Any]) -> None:
+    assert rig.svc.cfg.devices[0].port
+    faults = FaultRegisters(rig.svc.cfg.devices[0].port)
+
+    async def ph_status() -> tuple[Any, str]:
+        rig.wait_served(rig.records[-1]["scan"])
+        dv = await node(c, "Tags.ph").read_data_value(raise_on_bad_status=False)
+        return dv.Value.Value, dv.StatusCode.name
+
+    async def body() -> None:
+        nonlocal c
+        c = await connect(rig.port, pki, user=VIEWER)
+        try:
+            rig.scan(3)
+            value, status = await ph_status()
+            assert status == "Good" and 0 < value < 14
+            faults.sensor("ph", SensorFault.DEAD)  # the meter unplugged: 0 mA, below the range
+            rig.scan(2)
+            value, status = await ph_status()
+            assert rig.records[-1]["tags"]["ph"]["q"] == "out_of_range" and status == "BadOutOfRange"
+            assert value is None and rig.records[-1]["tags"]["ph"]["v"] < 0  # Part 4: a Bad value reads null
+            faults.sensor("ph", SensorFault.NAN)
+            rig.scan(2)
+            assert (await ph_status())[1] == "BadSensorFailure"
+            faults.clear()
+            rig.scan(2)
+            faults.sensor("ph", SensorFault.FREEZE)  # bit-identical for stale_scans: the last usable value
+            rig.scan(14)
+            assert rig.records[-1]["tags"]["ph"]["q"] == "stale"
+            assert (await ph_status())[1] == "UncertainLastUsableValue"
+            faults.clear()
+            rig.scan(2)
+            assert (await ph_status())[1] == "Good"
+        finally:
+            await c.disconnect()
+
+    c: Any = None
+    try:
+        run(body())
+    finally:
+        faults.close()
+
+
+def test_a_subscription_sees_every_scan(rig: Rig, pki: dict[str, Any]) -> None:
+    n = 30
+
+    class Handler:
+        def __init__(self) -> None:
+            self.scans: list[int] = []
+            self.ph: list[float] = []
+            self.events: list[Any] = []
+
+        def datachange_notification(self, n: Any, val: Any, data: Any) -> None:
+            (self.scans if isinstance(val, int) else self.ph).append(val)
+
+        def event_notification(self, ev: Any) -> None:
+            self.events.append(ev)
+
+    async def body() -> None:
+        c = await connect(rig.port, pki, user=VIEWER)
+        h = Handler()
+        try:
+            sub = await c.create_subscription(rig.svc.cfg.scan.period_s * 1000, h)
+            await sub.subscribe_data_change([node(c, "Status.scan_number"), node(c, "Tags.ph")])
+            await sub.subscribe_events(c.get_node(ua.NodeId("pilot", 2)), ua.ObjectIds.AlarmConditionType)
+            await asyncio.sleep(0.3)
+            for k in range(n):
+                await asyncio.to_thread(rig.scan)
+                deadline = time.monotonic() + 5
+                while k not in h.scans:  # each scan's change arrives before the next scan
+                    assert time.monotonic() < deadline, f"no data change for scan {k}"
+                    await asyncio.sleep(0.01)
+            assert h.scans == list(range(n))
+            assert h.ph[-1] == rig.records[-1]["x"]["ph"]
+            # An alarm raised and cleared: an AlarmConditionType event each, from the plant object.
+            faults = FaultRegisters(rig.svc.cfg.devices[0].port)
+            faults.sensor("ph", SensorFault.NAN)
+            await asyncio.to_thread(rig.scan, 2)
+            faults.clear()
+            faults.close()
+            await asyncio.to_thread(rig.scan, 2)
+            deadline = time.monotonic() + 5
+            while len(ph := [e for e in h.events if e.ConditionName == "bad_ph"]) < 2:
+                assert time.monotonic() < deadline, h.events
+                await asyncio.sleep(0.02)
+            assert [e.Message.Text for e in ph] == ["bad_ph raised", "bad_ph cleared"]
+            assert ph[0].Severity == 700 and ph[0].SourceName == "pilot" and ph[0].Retain and not ph[1].Retain
+        finally:
+            await c.disconnect()
+
+    run(body())
+
+
+# -- writes -----------------------------------------------------------------------------------------------------
+def test_writes_operator_accepted_and_logged_viewer_and_bad_values_refused(rig: Rig, pki: dict[str, Any]) -> None:
+    rig.scan(3)
+    rig.wait_served(2)
+
+    async def refused(n: Any, value: Any, code: str) -> None:
+        with pytest.raises(ua.UaStatusCodeError) as err:
+            await n.write_value(value)
+        assert type(err.value).__name__ == code, err.value
+
+    async def body() -> None:
+        viewer = await connect(rig.port, pki, user=VIEWER)
+        try:
+            await refused(
+                node(viewer, "Control.setpoint"), ua.Variant(8.0, ua.VariantType.Double), "BadUserAccessDenied"
+            )
+        finally:
+            await viewer.disconnect()
+        c = await connect(rig.port, pki)
+        try:
+            sp = node(c, "Control.setpoint")
+            await refused(sp, ua.Variant(12.5, ua.VariantType.Double), "BadOutOfRange")
+            await refused(sp, ua.Variant(math.nan, ua.VariantType.Double), "BadOutOfRange")
+            await refused(sp, ua.Variant("8", ua.VariantType.String), "BadTypeMismatch")
+            await refused(sp, ua.Variant(8, ua.VariantType.Int32), "BadTypeMismatch")
+            await refused(node(c, "Control.acid_valve"), ua.Variant(40.0, ua.VariantType.Double), "BadInvalidState")
+            await refused(node(c, "Control.mode"), ua.Variant("reset", ua.VariantType.String), "BadInvalidState")
+            await refused(node(c, "Control.mode"), ua.Variant("off", ua.VariantType.String), "BadOutOfRange")
+            assert rig.scan()["x"]["sp_override"] is None  # nothing of the refused writes reached the scan
+            await sp.write_value(ua.Variant(8.0, ua.VariantType.Double))
+            rec = rig.scan()
+            assert rec["x"]["sp_override"] == 8.0 and rec["sp_target"] == 8.0
+            await node(c, "Control.mode").write_value(ua.Variant("manual", ua.VariantType.String))
+            assert rig.scan()["mode"] == "manual"
+            await node(c, "Control.acid_valve").write_value(ua.Variant(42.0, ua.VariantType.Double))
+            assert rig.scan()["acid_valve"] == 42.0
+            await refused(node(c, "Control.base_valve"), ua.Variant(150.0, ua.VariantType.Double), "BadOutOfRange")
+            rig.wait_served(rig.records[-1]["scan"])
+            assert await node(c, "Control.acid_valve").read_value() == 42.0
+            assert await node(c, "Control.mode").read_value() == "manual"
+        finally:
+            await c.disconnect()
+        cu = await connect(rig.port, pki, user_cert=True)  # an X.509 user certificate with the operator role
+        try:
+            await node(cu, "Control.mode").write_value(ua.Variant("auto", ua.VariantType.String))
+        finally:
+            await cu.disconnect()
+        assert rig.scan()["mode"] == "auto"
+
+    run(body())
+    opcua = rig.svc.opcua
+    assert opcua is not None and opcua.writes == 4 and opcua.refused == 9
+    summary = rig.stop()
+    events = [m.data for m in iter_messages(summary.files[0], topics=["/events"])]
+    writes = [{k: v for k, v in e.items() if k not in ("t", "kind")} for e in events if e["kind"] == "operator_write"]
+    assert writes == [
+        {"mode": "auto", "setpoint": 8.0, "via": "opcua", "user": OPERATOR},
+        {"mode": "auto", "mode_request": "manual", "via": "opcua", "user": OPERATOR},
+        {"mode": "manual", "acid_valve_manual": 42.0, "via": "opcua", "user": OPERATOR},
+        {"mode": "manual", "mode_request": "auto", "via": "opcua", "user": "certuser"},
+    ]
+    assert any(e["kind"] == "opcua_listening" for e in events)
+
+
+# -- security ---------------------------------------------------------------------------------------------------
+def test_endpoints_are_encrypted_only_and_none_or_anonymous_is_refused(rig: Rig, pki: dict[str, Any]) -> None:
+    rig.scan(2)
+    url = f"opc.tcp://127.0.0.1:{rig.port}/phplc/"
+
+    async def body() -> None:
+        c = Client(url, timeout=10)
+        endpoints = await c.connect_and_get_server_endpoints()
+        assert {e.SecurityMode for e in endpoints} == {ua.MessageSecurityMode.SignAndEncrypt}
+        assert {e.SecurityPolicyUri.rsplit("#", 1)[1] for e in endpoints} == {
+            "Basic256Sha256",
+            "Aes128_Sha256_RsaOaep",
+            "Aes256_Sha256_RsaPss",
+        }
+        tokens = {t.TokenType for e in endpoints for t in e.UserIdentityTokens}
+        assert ua.UserTokenType.Anonymous not in tokens
+        # A session on an unsecured channel, password in clear (asyncua's server would open one): refused.
+        c = Client(url, timeout=10)
+        await c.connect_socket()
+        await c.send_hello()
+        await c.open_secure_channel()
+        try:
+            params = ua.CreateSessionParameters(
+                ClientDescription=ua.ApplicationDescription(ApplicationUri=CLIENT_URI),
+                EndpointUrl=url,
+                SessionName="none",
+                ClientNonce=os.urandom(32),
+                RequestedSessionTimeout=60000,
+            )
+            await c.uaclient.create_session(params)
+            token = ua.UserNameIdentityToken(PolicyId="username", UserName=OPERATOR, Password=PASSWORD.encode())
+            with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+                await c.uaclient.activate_session(ua.ActivateSessionParameters(UserIdentityToken=token))
+            with pytest.raises(ua.uaerrors.BadIdentityTokenRejected):
+                await c.uaclient.activate_session(
+                    ua.ActivateSessionParameters(UserIdentityToken=ua.AnonymousIdentityToken())
+                )
+        finally:
+            c.disconnect_socket()
+        # Encrypted, but anonymous, or a wrong password: refused.
+        with pytest.raises(ua.UaError):
+            await connect(rig.port, pki, user=None)
+        with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+            await connect(rig.port, pki, password="wrong")
+
+    run(body())
+    assert rig.svc.opcua is not None and rig.svc.opcua.users.refused >= 2
+
+
+def test_untrusted_client_certificate_is_refused_until_trusted(rig: Rig, pki: dict[str, Any]) -> None:
+    rig.scan(2)
+
+    async def body() -> None:
+        with pytest.raises(ua.uaerrors.BadCertificateUntrusted):
+            await connect(rig.port, pki, cert="untrusted")
+        rejected = list((rig.state / "rejected").iterdir())
+        assert len(rejected) == 1 and rejected[0].read_bytes() == pki["untrusted"].der
+        shutil.move(rejected[0], rig.state / "trusted" / rejected[0].name)  # docs/deploy.md: trust = mv
+        c = await connect(rig.port, pki, cert="untrusted")  # no restart: the trust directory is re-read
+        await c.disconnect()
+
+    run(body())
+
+
+def test_anonymous_when_allowed_is_read_only(
+    make_emulator: EmulatorFactory, tmp_path: Path, pki: dict[str, Any]
+) -> None:
+    r = make_rig(make_emulator, tmp_path, pki, allow_anonymous=True)
+    try:
+        r.scan(2)
+        r.wait_served(1)
+
+        async def body() -> None:
+            c = await connect(r.port, pki, user=None)
+            try:
+                assert await node(c, "Status.scan_number").read_value() == 1
+                with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+                    await node(c, "Control.setpoint").write_value(ua.Variant(8.0, ua.VariantType.Double))
+            finally:
+                await c.disconnect()
+
+        run(body())
+    finally:
+        r.stop()
+
+
+# -- the scan's side --------------------------------------------------------------------------------------------
+def test_the_scan_never_waits_for_the_opcua_server(rig: Rig) -> None:
+    opcua = rig.svc.opcua
+    assert opcua is not None
+    rig.scan(2)
+    stalled = threading.Event()
+    blocker = threading.Thread(target=opcua.call, args=(lambda: (time.sleep(2.0), stalled.set()),), daemon=True)
+    blocker.start()
+    time.sleep(0.1)  # the server's loop is now blocked
+    rig.scan(50)
+    assert not stalled.is_set()  # 50 scans while the server could not run
+    assert opcua.published == 52 and opcua._pending  # one wake-up outstanding, not 50
+    blocker.join(10)
+    rig.wait_served(51)
+    assert opcua.updates < 52  # the stalled records were superseded, not queued
+
+
+def test_off_by_default_and_a_clear_error_without_asyncua(
+    make_emulator: EmulatorFactory, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    emu = make_emulator(lockstep=True)
+    cfg = rig_config(emu.port, tmp_path)
+    assert not cfg.opcua.enabled and cfg.opcua.host == "127.0.0.1"
+    assert cfg.opcua.security_policies == ["Basic256Sha256", "Aes128Sha256RsaOaep", "Aes256Sha256RsaPss"]
+    svc = Service(cfg)
+    svc.start()
+    try:
+        assert svc.opcua is None and not any(t.name == "opcua" for t in threading.enumerate())
+    finally:
+        svc.stop()
+    monkeypatch.setitem(sys.modules, "asyncua", None)
+    with pytest.raises(OpcUaMissing, match=r"pip install 'phplc\[opcua\]'"):
+        require_asyncua()
+
+
+def test_no_users_and_no_anonymous_is_a_start_error(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    emu = make_emulator(lockstep=True)
+    cfg = rig_config(emu.port, tmp_path, opcua={"enabled": True, "port": 0})
+    svc = Service(cfg)
+    with pytest.raises(OSError, match="phplc opcua-user add"):
+        svc.start()
+    svc.stop()
+
+
+def test_opcua_user_cli_writes_salted_hashes(tmp_path: Path, pki: dict[str, Any]) -> None:
+    users = tmp_path / "users.json"
+
+    def cli(*args: str, stdin: str = "") -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "phplc.cli", "opcua-user", *args, "--file", str(users)],
+            input=stdin, capture_output=True, text=True, timeout=60, cwd=ROOT,
+        )  # fmt: skip
+
+    assert cli("add", "alice", "--role", "operator", stdin="s3cret\n").returncode == 0
+    assert cli("add", "bob", stdin="s3cret\n").returncode == 0  # read-only by default
+    assert cli("add", "carol", "--certificate", str(pki["user"].cert)).returncode == 0
+    assert users.stat().st_mode & 0o777 == 0o600
+    text = users.read_text()
+    assert "s3cret" not in text
+    got = read_users(users)
+    assert got["alice"].role == "operator" and got["alice"].check_password("s3cret")
+    assert not got["alice"].check_password("s3cret!") and got["bob"].role == "read-only"
+    assert got["alice"].password != got["bob"].password  # salted: same password, different hashes
+    assert got["carol"].password is None and got["carol"].certificate_sha256 is not None
+    listed = cli("list").stdout.splitlines()
+    assert [line.split("\t")[:2] for line in listed] == [
+        ["alice", "operator"],
+        ["bob", "read-only"],
+        ["carol", "read-only"],
+    ]
+    assert cli("add", "bad name", stdin="x\n").returncode == 2
+    assert cli("remove", "bob").returncode == 0 and set(read_users(users)) == {"alice", "carol"}
