@@ -22,6 +22,8 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -209,10 +211,14 @@ class OpcUaServer:
         self.updates = 0  # records written into the address space (the rest were superseded first)
         self.writes = 0
         self.refused = 0
+        self.update_s: deque[float] = deque(maxlen=TIMING_WINDOW)  # how long the server took per record
         self._server: Any = None
         self._wake: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._nodes: list[tuple[Point, Any]] = []
+        self._last: list[tuple[Any, str] | None] = []  # per node: the (value, status) last written
+        self._codes: dict[str, Any] = {}
+        self._index: dict[Any, int] = {}
         self._writable: dict[Any, Point] = {}
         self._alarm_gen: Any = None
         self._alarms: frozenset[str] = frozenset()
@@ -291,7 +297,9 @@ class OpcUaServer:
                 rec = self._rec
                 if rec is not None:
                     try:
+                        t0 = time.perf_counter()
                         await self._update(rec)
+                        self.update_s.append(time.perf_counter() - t0)
                     except Exception as exc:  # a bad record must not end serving
                         self.log.error("opcua_update_failed", error=str(exc))
         finally:
@@ -353,7 +361,9 @@ class OpcUaServer:
             if p.write is not None:
                 await node.set_writable()
                 self._writable[node.nodeid] = p
+            self._index[node.nodeid] = len(self._nodes)
             self._nodes.append((p, node.nodeid))
+            self._last.append(None)
         sf = self.cfg.safety
         alarms = folders["Alarms"]
         await alarms.add_property(idx, "ph_high_limit", sf.ph_high_alarm)
@@ -372,10 +382,19 @@ class OpcUaServer:
         ts = datetime.fromtimestamp(self.engine.log_time_ns(float(rec["t"])) / 1e9, UTC)
         now = datetime.now(UTC)
         self._p99 = (p99(self._lat[:]), p99(self._exe[:]))  # list copies are atomic: no lock shared with the scan
-        for p, nid in self._nodes:
+        last = self._last
+        for k, (p, nid) in enumerate(self._nodes):
             value, status = p.read(rec)
-            dv = ua.DataValue(_variant(p.kind, value), ua.StatusCode(getattr(ua.StatusCodes, status)), ts, now)
-            await server.write_attribute_value(nid, dv)
+            # A tag carries the scan's time each scan; the other nodes change seldom (mode, alarms, setpoint) and
+            # are written only when they do, which halves the server's work per scan.
+            prev = last[k]
+            if p.folder != "Tags" and prev is not None and _same(prev, (value, status)):
+                continue
+            last[k] = (value, status)
+            code = self._codes.get(status)
+            if code is None:
+                code = self._codes[status] = ua.StatusCode(getattr(ua.StatusCodes, status))
+            await server.write_attribute_value(nid, ua.DataValue(_variant(p.kind, value), code, ts, now))
         self.updates += 1
         await self._alarm_events(rec, ts)
 
@@ -445,7 +464,17 @@ class OpcUaServer:
             code = ua.StatusCodes.BadInvalidState if exc.state else ua.StatusCodes.BadOutOfRange
             raise refuse(code, exc.reason) from None
         post_request(self.engine, new, rec, via="opcua", user=user)
+        for wv, _ in ours:  # asyncua now stores the written value: the next update must overwrite it
+            self._last[self._index[wv.NodeId]] = None
         self.writes += 1
+
+
+def _same(a: tuple[Any, str], b: tuple[Any, str]) -> bool:
+    """Equal values and status (NaN equal to NaN: an unchanged missing value)."""
+    if a[1] != b[1]:
+        return False
+    x, y = a[0], b[0]
+    return bool(x == y or (isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y)))
 
 
 def _ua() -> Any:
