@@ -10,6 +10,8 @@
 #   DESTDIR    staging root, default empty (install into /)
 #   PREFIX     install prefix, default /opt/phplc (the unit files expect /opt/phplc/venv/bin/phplc)
 #   PYTHON     interpreter for the virtualenv (>= 3.11, with the venv module), default python3
+#   PHPLC_EXTRAS  optional features to install too, comma-separated: "opcua" (the OPC UA server, asyncua and its
+#              dependencies from the hashed requirements.lock)
 #   PIP_ARGS   extra pip install arguments, e.g. "--no-index --find-links /media/wheels" on an offline site (the
 #              wheels must be the locked versions: their hashes are checked)
 #
@@ -22,6 +24,10 @@ DESTDIR=${DESTDIR:-}
 PREFIX=${PREFIX:-/opt/phplc}
 PYTHON=${PYTHON:-python3}
 PIP_ARGS=${PIP_ARGS:-}
+PHPLC_EXTRAS=${PHPLC_EXTRAS:-}
+# The opcua extra's packages beyond the runtime lock: asyncua's dependency closure (tests/test_deploy.py checks
+# this list against the installed asyncua's requirements).
+OPCUA_PACKAGES="asyncua aiosqlite anyio cffi cryptography idna pycparser python-dateutil pytz sortedcontainers tzdata wait-for2"
 
 SRC=$(cd "$(dirname "$0")/.." && pwd)
 LOCK="$SRC/requirements-runtime.lock"
@@ -59,6 +65,20 @@ say "virtualenv $VENV ($("$PYTHON" -c 'import sys; print(sys.executable, sys.ver
 say "pip install --require-hashes -r $LOCK${PIP_ARGS:+ ($PIP_ARGS)}"
 # shellcheck disable=SC2086  # PIP_ARGS is a list of words
 "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --require-hashes $PIP_ARGS -r "$LOCK"
+for extra in $(printf '%s' "$PHPLC_EXTRAS" | tr ',' ' '); do
+    case "$extra" in
+    opcua) pkgs=$OPCUA_PACKAGES ;;
+    *) need "PHPLC_EXTRAS: unknown extra '$extra' (known: opcua)" ;;
+    esac
+    extra_lock="$DESTDIR$PREFIX/requirements-$extra.lock"
+    mkdir -p "$(dirname "$extra_lock")"
+    # Each package's block of the hashed lock (its pin, its hashes, its "via" comments), nothing else.
+    awk -v pkgs=" $pkgs " '/^[A-Za-z0-9]/ { split($1, a, "=="); keep = index(pkgs, " " a[1] " ") > 0 } keep' \
+        "$SRC/requirements.lock" >"$extra_lock"
+    say "pip install --require-hashes -r $extra_lock (extra $extra)"
+    # shellcheck disable=SC2086
+    "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --require-hashes $PIP_ARGS -r "$extra_lock"
+done
 say "pip install --no-deps $SRC"
 # shellcheck disable=SC2086
 "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation $PIP_ARGS "$SRC"

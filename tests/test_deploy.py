@@ -349,3 +349,39 @@ def test_install_checks_its_prerequisites_and_says_what_to_install(tmp_path: Pat
     assert out.returncode == 2, out
     assert ("python3-venv" if missing == "venv" else "install Python >= 3.11") in out.stderr, out.stderr
     assert not root.exists()
+
+
+def test_the_opcua_extras_package_list_is_asyncuas_closure_beyond_the_runtime_lock() -> None:
+    """install.sh's PHPLC_EXTRAS=opcua installs these blocks of requirements.lock: a package missing from the list
+    would make the hashed install fail on the target, an extra one would install what nothing needs."""
+    from importlib.metadata import requires
+
+    from packaging.requirements import Requirement
+
+    def norm(name: str) -> str:
+        return re.sub(r"[-_.]+", "-", name).lower()
+
+    closure: set[str] = set()
+    todo = ["asyncua"]
+    while todo:
+        name = todo.pop()
+        if norm(name) in closure:
+            continue
+        closure.add(norm(name))
+        for line in requires(name) or []:
+            req = Requirement(line)
+            if req.marker is None or req.marker.evaluate({"extra": ""}):
+                todo.append(req.name)
+    runtime = {
+        norm(m.group(1))
+        for m in re.finditer(r"^([A-Za-z0-9][\w.-]*)==", (ROOT / "requirements-runtime.lock").read_text(), re.M)
+    }
+    script = (DEPLOY / "install.sh").read_text()
+    listed = re.search(r'^OPCUA_PACKAGES="([^"]+)"', script, re.M)
+    assert listed is not None
+    assert set(listed.group(1).split()) == closure - runtime
+    locked = {
+        norm(m.group(1))
+        for m in re.finditer(r"^([A-Za-z0-9][\w.-]*)==", (ROOT / "requirements.lock").read_text(), re.M)
+    }
+    assert closure - runtime <= locked
