@@ -10,7 +10,9 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -60,9 +62,20 @@ def one_run(port: int, work: Path, duration: float, subscribed: bool) -> dict[st
     engine = svc.start()
     client: subprocess.Popen[str] | None = None
     out: dict[str, float] = {}
+    publish_s: list[float] = []
     try:
         if subscribed:
             assert svc.opcua is not None
+            # The scan's own cost of the hand-off: the listener, timed where the scan calls it.
+            publish = svc.opcua.publish
+            k = engine.listeners.index(publish)
+
+            def timed(rec: dict[str, Any]) -> None:
+                t0 = time.perf_counter()
+                publish(rec)
+                publish_s.append(time.perf_counter() - t0)
+
+            engine.listeners[k] = timed
             client = subprocess.Popen(
                 [sys.executable, str(ROOT / "bench" / "opcua_client.py"), f"opc.tcp://127.0.0.1:{svc.opcua.port}/phplc/",
                  str(work / "client.der"), str(work / "client.pem"), USER, PASSWORD, str(PERIOD_S * 1000),
@@ -83,6 +96,9 @@ def one_run(port: int, work: Path, duration: float, subscribed: bool) -> dict[st
             got = json.loads(client.stdout.readline())
             out["changes_per_scan"] = got["changes"] / stats["scans"]
             out["updates_per_scan"] = svc.opcua.updates / svc.opcua.published
+            pub = sorted(publish_s)
+            out["publish_p50_us"] = pub[len(pub) // 2] * 1e6
+            out["publish_p99_us"] = pub[int(0.99 * (len(pub) - 1))] * 1e6
             ups = sorted(svc.opcua.update_s)
             out["update_p50_us"] = ups[len(ups) // 2] * 1e6
             out["update_p99_us"] = ups[int(0.99 * (len(ups) - 1))] * 1e6
@@ -114,6 +130,8 @@ def run(quick: bool = False) -> dict[str, float]:
     out["opcua_subscribed_variables"] = sub[0]["subscribed"]
     out["opcua_changes_per_scan"] = statistics.median(r["changes_per_scan"] for r in sub)
     out["opcua_updates_per_scan"] = statistics.median(r["updates_per_scan"] for r in sub)
+    out["opcua_publish_p50_us"] = statistics.median(r["publish_p50_us"] for r in sub)
+    out["opcua_publish_p99_us"] = statistics.median(r["publish_p99_us"] for r in sub)
     out["opcua_update_p50_us"] = statistics.median(r["update_p50_us"] for r in sub)
     out["opcua_update_p99_us"] = statistics.median(r["update_p99_us"] for r in sub)
     out["opcua_scan_seconds_each"] = duration * rounds

@@ -368,6 +368,10 @@ class Config(Model):
         op, me = self.operator, self.metrics
         if op.enabled and me.enabled and op.port == me.port != 0 and op.host == me.host:
             problems.append(f"metrics.port: {me.port} is also the operator interface's port")
+        ua = self.opcua
+        for other, name in ((op, "operator interface"), (me, "metrics endpoint")):
+            if ua.enabled and other.enabled and ua.port == other.port != 0 and ua.host == other.host:
+                problems.append(f"opcua.port: {ua.port} is also the {name}'s port")
         devices = [d.name for d in self.devices]
         if len(set(devices)) != len(devices):
             problems.append("devices: duplicate device names")

@@ -7,6 +7,7 @@ import asyncio
 import math
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -104,10 +105,10 @@ class Rig:
         opcua = self.svc.opcua
         assert opcua is not None
         deadline = time.monotonic() + timeout_s
-        while opcua.updates == 0 or opcua._rec is None or opcua._pending or self.records[-1]["scan"] != scan:
+        assert self.records[-1]["scan"] == scan
+        while opcua.served != opcua.published:
             assert time.monotonic() < deadline, "the server did not take the record"
             time.sleep(0.005)
-        time.sleep(0.02)  # its update of the nodes runs right after it takes the record
 
 
 def make_rig(make_emulator: EmulatorFactory, tmp_path: Path, pki: dict[str, Any], **opcua: Any) -> Rig:
@@ -467,12 +468,13 @@ def test_the_scan_never_waits_for_the_opcua_server(rig: Rig) -> None:
     blocker = threading.Thread(target=opcua.call, args=(lambda: (time.sleep(2.0), stalled.set()),), daemon=True)
     blocker.start()
     time.sleep(0.1)  # the server's loop is now blocked
+    updates = opcua.updates
     rig.scan(50)
     assert not stalled.is_set()  # 50 scans while the server could not run
-    assert opcua.published == 52 and opcua._pending  # one wake-up outstanding, not 50
+    assert opcua.published == 52 and opcua.updates == updates  # handed over, nothing taken yet
     blocker.join(10)
     rig.wait_served(51)
-    assert opcua.updates < 52  # the stalled records were superseded, not queued
+    assert opcua.updates <= updates + 2  # the stalled records were superseded, not queued
 
 
 def test_off_by_default_and_a_clear_error_without_asyncua(
@@ -530,3 +532,80 @@ def test_opcua_user_cli_writes_salted_hashes(tmp_path: Path, pki: dict[str, Any]
     ]
     assert cli("add", "bad name", stdin="x\n").returncode == 2
     assert cli("remove", "bob").returncode == 0 and set(read_users(users)) == {"alice", "carol"}
+
+
+def test_config_checks_the_opcua_section(tmp_path: Path) -> None:
+    from phplc.config import ConfigError
+
+    from .conftest import controller_config
+
+    with pytest.raises(ConfigError, match=r"opcua\.port: 5021 is also the operator interface's port"):
+        controller_config(5020, tmp_path, opcua={"enabled": True, "port": 5021}, operator={"enabled": True})
+    with pytest.raises(ConfigError, match=r"opcua\.security_policies\.0"):
+        controller_config(5020, tmp_path, opcua={"security_policies": ["Basic128Rsa15"]})
+    out = subprocess.run(
+        [sys.executable, "-m", "phplc.cli", "check-config", str(ROOT / "config" / "emulator.toml")],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+    )  # fmt: skip
+    assert out.returncode == 0 and "OPC UA" not in out.stdout  # off by default
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_phplc_run_serves_opcua_and_refuses_to_start_without_users(tmp_path: Path, pki: dict[str, Any]) -> None:
+    from plant_emulator.tools.process import EmulatorProcess
+
+    emulator = EmulatorProcess()
+    try:
+        port = _free_port()
+        text = (ROOT / "config" / "emulator.toml").read_text().replace("port = 5020", f"port = {emulator.port}")
+        config = tmp_path / "phplc.toml"
+        config.write_text(text + f"\n[opcua]\nenabled = true\nport = {port}\n")
+        cmd = [sys.executable, "-m", "phplc.cli", "run", "--config", str(config), "--clock", "realtime"]
+        logs = tmp_path / "logs"
+        out = subprocess.run(
+            [*cmd, "--duration", "5", "--log-dir", str(logs)], cwd=ROOT, capture_output=True, text=True, timeout=120
+        )
+        assert out.returncode == 2 and "phplc opcua-user add NAME --file" in out.stderr
+        state = logs / "opcua"  # the default state directory: <log directory>/opcua
+        add_user(state / "users.json", VIEWER, "read-only", password=PASSWORD)
+        (state / "trusted").mkdir(exist_ok=True)
+        shutil.copy(pki["trusted"].cert, state / "trusted")
+        proc = subprocess.Popen(
+            [*cmd, "--duration", "30", "--log-dir", str(logs)], cwd=ROOT, stderr=subprocess.PIPE, text=True
+        )
+
+        async def body() -> list[int]:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    c = await connect(port, pki, user=VIEWER)
+                    break
+                except (TimeoutError, OSError, ua.UaError):
+                    assert proc.poll() is None and time.monotonic() < deadline, "no OPC UA server"
+                    await asyncio.sleep(0.5)
+            try:
+                seen = [await node(c, "Status.scan_number").read_value()]
+                await asyncio.sleep(1.0)
+                seen.append(await node(c, "Status.scan_number").read_value())
+                return seen
+            finally:
+                await c.disconnect()
+
+        try:
+            first, later = run(body())
+            assert later >= first + 5  # scanning at 100 ms, served live
+            proc.send_signal(signal.SIGTERM)
+            _, stderr = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, stderr[-2000:]
+        assert (state / "server-cert.der").exists() and (state / "server-key.pem").stat().st_mode & 0o777 == 0o600
+        assert '"event": "opcua_listening"' in stderr
+    finally:
+        emulator.close()

@@ -91,6 +91,12 @@ def summary(cfg: Config) -> str:
             "referenced to)"
         )
     lines.append(f"  feedforward {'on' if cfg.strategy.feedforward.enabled else 'off'}; logs -> {cfg.record.directory}")
+    ua = cfg.opcua
+    if ua.enabled:
+        lines.append(
+            f"  OPC UA on {ua.host}:{ua.port}: {', '.join(ua.security_policies)}; anonymous "
+            f"{'read-only' if ua.allow_anonymous else 'refused'}"
+        )
     return "\n".join(lines)
 
 

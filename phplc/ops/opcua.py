@@ -6,9 +6,11 @@ time as the source timestamp), the setpoint, mode and outputs, the alarms (a Boo
 ``AlarmConditionType`` event on every raise and clear) and the controller's state and counters.
 
 The scan's part is ``publish``: it keeps a reference to the latest /scan record (never mutated once published)
-and, when the server has taken the previous one, schedules one wake-up on the server's loop. So at most one
-hand-off is ever pending: a slow server skips records (counted), it never queues them, and the scan never waits.
-The server updates its nodes from the record on its own loop; subscriptions see a data change per scan.
+and counts it; nothing else, no system call, no lock. The server looks for a new record every quarter scan period
+on its own loop and writes its nodes from it, so subscriptions see a data change per scan; a slow server skips
+records (``updates`` < ``published``), it never queues them, and the scan never waits. (Waking the server from the
+scan instead, with ``call_soon_threadsafe``, cost the scan 48 µs p50 and 1.9 ms p99 in bench/bench_opcua.py: the
+woken thread takes the GIL in the middle of the scan.)
 
 Writes (setpoint, mode, the manual outputs) go through asyncua's pre-write hook, as a whole request: the user's
 role first (read-only: ``BadUserAccessDenied``), then each value's type (``BadTypeMismatch``), then the operator
@@ -20,6 +22,7 @@ with ``via = "opcua"`` and the user). A refused request changes nothing.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import time
@@ -203,7 +206,10 @@ class OpcUaServer:
         self.clients = TrustedClients(self.trust_dir, state_dir / "crl", state_dir / "rejected")
         # Written by the scan thread only; read by the server thread.
         self._rec: dict[str, Any] | None = None
-        self._pending = False
+        self._taken = 0  # ``published`` when the server last took a record
+        self.served = 0  # ... and when it had written that record into its nodes
+        # The server looks for a new record this often: a quarter period (5–250 ms), so every scan is seen.
+        self.poll_s = min(max(cfg.scan.period_s / 4, 0.005), 0.25)
         self._lat = [math.nan] * TIMING_WINDOW
         self._exe = [math.nan] * TIMING_WINDOW
         self._n = 0
@@ -213,8 +219,6 @@ class OpcUaServer:
         self.refused = 0
         self.update_s: deque[float] = deque(maxlen=TIMING_WINDOW)  # how long the server took per record
         self._server: Any = None
-        self._wake: asyncio.Event | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
         self._nodes: list[tuple[Point, Any]] = []
         self._last: list[tuple[Any, str] | None] = []  # per node: the (value, status) last written
         self._codes: dict[str, Any] = {}
@@ -232,9 +236,6 @@ class OpcUaServer:
         self._n += 1
         self._rec = rec
         self.published += 1
-        if not self._pending and self._loop is not None and self._wake is not None:
-            self._pending = True  # cleared by the server when it takes the record: one wake-up outstanding at most
-            self._loop.call_soon_threadsafe(self._wake.set)
 
     # -- hosting ---------------------------------------------------------------------------------------------------
     def start(self, timeout_s: float = 60.0) -> int:
@@ -250,11 +251,10 @@ class OpcUaServer:
         return self._host.call(fn, timeout_s)
 
     async def _serve(self) -> None:
+        from asyncua.common.callback import CallbackType
         from asyncua.server.server import Server
 
         ua = _ua()
-        from asyncua.common.callback import CallbackType
-
         logging.getLogger("asyncua").setLevel(logging.ERROR)  # its per-request INFO/WARNING lines; ours say why
         oc = self.cfg.opcua
         cert, key = ensure_server_certificate(self.state_dir, self.application_uri, f"phplc {self.cfg.plant.name}")
@@ -274,36 +274,27 @@ class OpcUaServer:
         server.set_certificate_validator(self.clients)
         server.subscribe_server_callback(CallbackType.PreWrite, self._pre_write)
         await self._build(server)
-        self._loop = asyncio.get_running_loop()
-        self._wake = asyncio.Event()
         await server.start()
         self._server = server
         self.port = int(server.bserver.port) if server.bserver is not None else self.port
         self.log.info("opcua_listening", host=self.host, port=self.port, policies=oc.security_policies)
 
     async def _run(self, stop: asyncio.Event) -> None:
-        """Take the latest record whenever the scan hands one over, until stopped."""
-        assert self._wake is not None
-        stopping = asyncio.ensure_future(stop.wait())
-        try:
-            while not stop.is_set():
-                woken = asyncio.ensure_future(self._wake.wait())
-                await asyncio.wait({woken, stopping}, return_when=asyncio.FIRST_COMPLETED)
-                woken.cancel()
-                if stop.is_set():
-                    return
-                self._wake.clear()
-                self._pending = False
-                rec = self._rec
-                if rec is not None:
-                    try:
-                        t0 = time.perf_counter()
-                        await self._update(rec)
-                        self.update_s.append(time.perf_counter() - t0)
-                    except Exception as exc:  # a bad record must not end serving
-                        self.log.error("opcua_update_failed", error=str(exc))
-        finally:
-            stopping.cancel()
+        """Take the latest record whenever there is a new one, until stopped."""
+        while not stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), self.poll_s)
+            published, rec = self.published, self._rec
+            if rec is None or published == self._taken:
+                continue
+            self._taken = published
+            try:
+                t0 = time.perf_counter()
+                await self._update(rec)
+                self.update_s.append(time.perf_counter() - t0)
+                self.served = published
+            except Exception as exc:  # a bad record must not end serving
+                self.log.error("opcua_update_failed", error=str(exc))
 
     async def _shutdown(self) -> None:
         if self._server is not None:
