@@ -358,6 +358,8 @@ def test_the_opcua_extras_package_list_is_asyncuas_closure_beyond_the_runtime_lo
 
     from packaging.requirements import Requirement
 
+    pytest.importorskip("asyncua")  # make test-newest leaves the extra out
+
     def norm(name: str) -> str:
         return re.sub(r"[-_.]+", "-", name).lower()
 
