@@ -58,6 +58,11 @@ command -v "$PYTHON" >/dev/null 2>&1 ||
 "$PYTHON" -c 'import venv, ensurepip' >/dev/null 2>&1 ||
     need "$PYTHON has no working venv module (venv/ensurepip missing): install it (Debian/Ubuntu: apt install python3-venv, or python$("$PYTHON" -c 'import sys; print("%d.%d" % sys.version_info[:2])')-venv; Fedora/RHEL: part of python3)"
 
+EXTRAS=$(printf '%s' "$PHPLC_EXTRAS" | tr ',' ' ')
+for extra in $EXTRAS; do
+    [ "$extra" = opcua ] || need "PHPLC_EXTRAS: unknown extra '$extra' (known: opcua)"
+done
+
 say "virtualenv $VENV ($("$PYTHON" -c 'import sys; print(sys.executable, sys.version.split()[0])'))"
 "$PYTHON" -m venv "$VENV"
 # Exactly the tested bits: every dependency (pip and the build backend too) from the hashed runtime lock, then
@@ -65,11 +70,8 @@ say "virtualenv $VENV ($("$PYTHON" -c 'import sys; print(sys.executable, sys.ver
 say "pip install --require-hashes -r $LOCK${PIP_ARGS:+ ($PIP_ARGS)}"
 # shellcheck disable=SC2086  # PIP_ARGS is a list of words
 "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --require-hashes $PIP_ARGS -r "$LOCK"
-for extra in $(printf '%s' "$PHPLC_EXTRAS" | tr ',' ' '); do
-    case "$extra" in
-    opcua) pkgs=$OPCUA_PACKAGES ;;
-    *) need "PHPLC_EXTRAS: unknown extra '$extra' (known: opcua)" ;;
-    esac
+for extra in $EXTRAS; do
+    pkgs=$OPCUA_PACKAGES # the one extra so far (checked above)
     extra_lock="$DESTDIR$PREFIX/requirements-$extra.lock"
     mkdir -p "$(dirname "$extra_lock")"
     # Each package's block of the hashed lock (its pin, its hashes, its "via" comments), nothing else.

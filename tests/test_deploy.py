@@ -387,3 +387,30 @@ def test_the_opcua_extras_package_list_is_asyncuas_closure_beyond_the_runtime_lo
         for m in re.finditer(r"^([A-Za-z0-9][\w.-]*)==", (ROOT / "requirements.lock").read_text(), re.M)
     }
     assert closure - runtime <= locked
+
+
+def test_install_with_the_opcua_extra(tmp_path: Path) -> None:
+    """PHPLC_EXTRAS=opcua: asyncua and its closure at the locked versions, hash-checked, and the installed phplc
+    can build its OPC UA server's certificate (cryptography works in that venv)."""
+    pytest.importorskip("asyncua")
+    root = tmp_path / "root"
+    env = {**os.environ, "DESTDIR": str(root), "PREFIX": "/opt/phplc", "PYTHON": sys.executable, "PIP_ARGS": "",
+           "PHPLC_EXTRAS": "opcua"}  # fmt: skip
+    env.pop("PYTHONPATH", None)
+    out = subprocess.run(["sh", str(DEPLOY / "install.sh")], env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "(extra opcua)" in out.stdout
+    py = str(root / "opt" / "phplc" / "venv" / "bin" / "python")
+    code = (
+        "import asyncua, cryptography, pathlib, sys; from phplc.ops.opcua_security import ensure_server_certificate;"
+        "c, k = ensure_server_certificate(pathlib.Path(sys.argv[1]), 'urn:phplc:x', 'x'); print(asyncua.__file__)"
+    )
+    got = subprocess.run(
+        [py, "-c", code, str(tmp_path / "state")], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert got.returncode == 0 and str(root) in got.stdout, got.stderr[-2000:]
+    assert (tmp_path / "state" / "server-cert.der").stat().st_size > 500
+    bad_env = {**env, "PHPLC_EXTRAS": "nope", "DESTDIR": str(tmp_path / "r2")}
+    bad = subprocess.run(["sh", str(DEPLOY / "install.sh")], env=bad_env, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "unknown extra 'nope'" in bad.stderr
+    assert not (tmp_path / "r2").exists()  # refused before it created anything
