@@ -8,6 +8,7 @@ verifies the installed units against the real entry points in its scratch root.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import shlex
@@ -160,11 +161,50 @@ device = EmulatorDevice(Plant(PlantParams.default(), seed=1), RegisterMap.build(
 emu = ThreadedEmulator(EmulatorServer(device, port=0))
 emu.start()
 tmp = Path(tempfile.mkdtemp())
-cfg = controller_config(emu.port, tmp, operator={"enabled": True, "port": 0}, metrics={"enabled": True, "port": 0})
+try:  # the OPC UA server too, when its extra is installed: RSA, AES and X.509 under the same hardening
+    import asyncio, socket
+    from asyncua import Client
+    from asyncua.crypto import cert_gen
+    from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+    from cryptography import x509
+    from cryptography.hazmat.primitives.serialization import Encoding
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+    from phplc.ops.opcua_security import add_user
+except ImportError:
+    opcua = {}
+else:
+    state = tmp / "opcua"
+    add_user(state / "users.json", "viewer", "read-only", password="pw")
+    key = cert_gen.generate_private_key()
+    names = [x509.UniformResourceIdentifier("urn:t"), x509.DNSName(socket.gethostname())]
+    cert = cert_gen.generate_self_signed_app_certificate(key, "t", {}, names, [ExtendedKeyUsageOID.CLIENT_AUTH])
+    (state / "trusted").mkdir()
+    (state / "trusted" / "t.der").write_bytes(cert.public_bytes(Encoding.DER))
+    (tmp / "t.der").write_bytes(cert.public_bytes(Encoding.DER))
+    (tmp / "t.pem").write_bytes(cert_gen.dump_private_key_as_pem(key))
+    opcua = {"opcua": {"enabled": True, "port": 0, "state_dir": str(state)}}
+cfg = controller_config(
+    emu.port, tmp, operator={"enabled": True, "port": 0}, metrics={"enabled": True, "port": 0}, **opcua
+)
 svc = Service(cfg)
 engine = svc.start()
 for _ in range(100):
     engine.scan_once()
+if opcua:
+    async def read_scan_number():
+        c = Client(f"opc.tcp://127.0.0.1:{svc.opcua.port}/phplc/", timeout=10)
+        c.application_uri = "urn:t"
+        await c.set_security(SecurityPolicyBasic256Sha256, str(tmp / "t.der"), str(tmp / "t.pem"))
+        c.set_user("viewer")
+        c.set_password("pw")
+        async with c:
+            for _ in range(100):
+                n = await c.nodes.objects.get_child(["2:pilot", "2:Status", "2:scan_number"])
+                if await n.read_value() == 99:
+                    return
+                await asyncio.sleep(0.05)
+        raise AssertionError("OPC UA did not serve scan 99")
+    asyncio.run(read_scan_number())
 client = ModbusTcpClient("127.0.0.1", port=svc.operator.port, timeout=2, retries=0)
 client.connect()
 assert not client.read_input_registers(0, count=31, device_id=1).isError()
@@ -173,7 +213,7 @@ urllib.request.urlopen(f"http://127.0.0.1:{svc.metrics.port}/metrics", timeout=5
 summary = svc.stop()
 emu.stop()
 assert summary.scans == 100 and summary.dropped == 0, summary
-print("ok", summary.scans)
+print("ok", summary.scans, "with opcua" if opcua else "")
 """
 
 
@@ -191,11 +231,13 @@ def hardened_run(tmp_path: Path, mode: str, wrapper: list[str] | None = None) ->
 
 def test_the_controller_runs_with_write_xor_execute_memory(tmp_path: Path) -> None:
     """MemoryDenyWriteExecute=yes: the kernel's own W^X switch (PR_SET_MDWE, Linux ≥ 6.3) refuses the same
-    mappings; CPython, numpy, pydantic, pymodbus and the HTTP server must run a closed loop under it."""
+    mappings; CPython, numpy, pydantic, pymodbus, the HTTP server and (with its extra) the OPC UA server with an
+    encrypted session must run a closed loop under it."""
     out = hardened_run(tmp_path, "mdwe")
     if out.returncode == 77:
         pytest.skip("this kernel has no PR_SET_MDWE (Linux < 6.3)")
     assert out.returncode == 0 and "ok 100" in out.stdout, out.stderr[-3000:]
+    assert ("with opcua" in out.stdout) == (importlib.util.find_spec("asyncua") is not None)
 
 
 def filter_groups(name: str) -> set[str]:
