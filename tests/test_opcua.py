@@ -609,3 +609,29 @@ def test_phplc_run_serves_opcua_and_refuses_to_start_without_users(tmp_path: Pat
         assert '"event": "opcua_listening"' in stderr
     finally:
         emulator.close()
+
+
+def test_none_when_configured_is_an_unsecured_endpoint(
+    make_emulator: EmulatorFactory, tmp_path: Path, pki: dict[str, Any]
+) -> None:
+    """The escape hatch for a trusted network: "None" in security_policies adds the unsecured endpoint, and a
+    password login on it is then accepted (the token's password still encrypted to the server's certificate, the
+    session itself not); the encrypted endpoints stay."""
+    r = make_rig(make_emulator, tmp_path, pki, security_policies=["None", "Basic256Sha256"])
+    try:
+        r.scan(2)
+        r.wait_served(1)
+
+        async def body() -> None:
+            c = Client(f"opc.tcp://127.0.0.1:{r.port}/phplc/", timeout=10)
+            modes = {e.SecurityMode for e in await c.connect_and_get_server_endpoints()}
+            assert modes == {ua.MessageSecurityMode.None_, ua.MessageSecurityMode.SignAndEncrypt}
+            c = Client(f"opc.tcp://127.0.0.1:{r.port}/phplc/", timeout=10)
+            c.set_user(VIEWER)
+            c.set_password(PASSWORD)
+            async with c:
+                assert await node(c, "Status.scan_number").read_value() == 1
+
+        run(body())
+    finally:
+        r.stop()
