@@ -8,6 +8,7 @@ verifies the installed units against the real entry points in its scratch root.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import shlex
@@ -160,11 +161,50 @@ device = EmulatorDevice(Plant(PlantParams.default(), seed=1), RegisterMap.build(
 emu = ThreadedEmulator(EmulatorServer(device, port=0))
 emu.start()
 tmp = Path(tempfile.mkdtemp())
-cfg = controller_config(emu.port, tmp, operator={"enabled": True, "port": 0}, metrics={"enabled": True, "port": 0})
+try:  # the OPC UA server too, when its extra is installed: RSA, AES and X.509 under the same hardening
+    import asyncio, socket
+    from asyncua import Client
+    from asyncua.crypto import cert_gen
+    from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+    from cryptography import x509
+    from cryptography.hazmat.primitives.serialization import Encoding
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+    from phplc.ops.opcua_security import add_user
+except ImportError:
+    opcua = {}
+else:
+    state = tmp / "opcua"
+    add_user(state / "users.json", "viewer", "read-only", password="pw")
+    key = cert_gen.generate_private_key()
+    names = [x509.UniformResourceIdentifier("urn:t"), x509.DNSName(socket.gethostname())]
+    cert = cert_gen.generate_self_signed_app_certificate(key, "t", {}, names, [ExtendedKeyUsageOID.CLIENT_AUTH])
+    (state / "trusted").mkdir()
+    (state / "trusted" / "t.der").write_bytes(cert.public_bytes(Encoding.DER))
+    (tmp / "t.der").write_bytes(cert.public_bytes(Encoding.DER))
+    (tmp / "t.pem").write_bytes(cert_gen.dump_private_key_as_pem(key))
+    opcua = {"opcua": {"enabled": True, "port": 0, "state_dir": str(state)}}
+cfg = controller_config(
+    emu.port, tmp, operator={"enabled": True, "port": 0}, metrics={"enabled": True, "port": 0}, **opcua
+)
 svc = Service(cfg)
 engine = svc.start()
 for _ in range(100):
     engine.scan_once()
+if opcua:
+    async def read_scan_number():
+        c = Client(f"opc.tcp://127.0.0.1:{svc.opcua.port}/phplc/", timeout=10)
+        c.application_uri = "urn:t"
+        await c.set_security(SecurityPolicyBasic256Sha256, str(tmp / "t.der"), str(tmp / "t.pem"))
+        c.set_user("viewer")
+        c.set_password("pw")
+        async with c:
+            for _ in range(100):
+                n = await c.nodes.objects.get_child(["2:pilot", "2:Status", "2:scan_number"])
+                if await n.read_value() == 99:
+                    return
+                await asyncio.sleep(0.05)
+        raise AssertionError("OPC UA did not serve scan 99")
+    asyncio.run(read_scan_number())
 client = ModbusTcpClient("127.0.0.1", port=svc.operator.port, timeout=2, retries=0)
 client.connect()
 assert not client.read_input_registers(0, count=31, device_id=1).isError()
@@ -173,7 +213,7 @@ urllib.request.urlopen(f"http://127.0.0.1:{svc.metrics.port}/metrics", timeout=5
 summary = svc.stop()
 emu.stop()
 assert summary.scans == 100 and summary.dropped == 0, summary
-print("ok", summary.scans)
+print("ok", summary.scans, "with opcua" if opcua else "")
 """
 
 
@@ -191,11 +231,13 @@ def hardened_run(tmp_path: Path, mode: str, wrapper: list[str] | None = None) ->
 
 def test_the_controller_runs_with_write_xor_execute_memory(tmp_path: Path) -> None:
     """MemoryDenyWriteExecute=yes: the kernel's own W^X switch (PR_SET_MDWE, Linux ≥ 6.3) refuses the same
-    mappings; CPython, numpy, pydantic, pymodbus and the HTTP server must run a closed loop under it."""
+    mappings; CPython, numpy, pydantic, pymodbus, the HTTP server and (with its extra) the OPC UA server with an
+    encrypted session must run a closed loop under it."""
     out = hardened_run(tmp_path, "mdwe")
     if out.returncode == 77:
         pytest.skip("this kernel has no PR_SET_MDWE (Linux < 6.3)")
     assert out.returncode == 0 and "ok 100" in out.stdout, out.stderr[-3000:]
+    assert ("with opcua" in out.stdout) == (importlib.util.find_spec("asyncua") is not None)
 
 
 def filter_groups(name: str) -> set[str]:
@@ -349,3 +391,68 @@ def test_install_checks_its_prerequisites_and_says_what_to_install(tmp_path: Pat
     assert out.returncode == 2, out
     assert ("python3-venv" if missing == "venv" else "install Python >= 3.11") in out.stderr, out.stderr
     assert not root.exists()
+
+
+def test_the_opcua_extras_package_list_is_asyncuas_closure_beyond_the_runtime_lock() -> None:
+    """install.sh's PHPLC_EXTRAS=opcua installs these blocks of requirements.lock: a package missing from the list
+    would make the hashed install fail on the target, an extra one would install what nothing needs."""
+    from importlib.metadata import requires
+
+    from packaging.requirements import Requirement
+
+    pytest.importorskip("asyncua")  # make test-newest leaves the extra out
+
+    def norm(name: str) -> str:
+        return re.sub(r"[-_.]+", "-", name).lower()
+
+    closure: set[str] = set()
+    todo = ["asyncua"]
+    while todo:
+        name = todo.pop()
+        if norm(name) in closure:
+            continue
+        closure.add(norm(name))
+        for line in requires(name) or []:
+            req = Requirement(line)
+            if req.marker is None or req.marker.evaluate({"extra": ""}):
+                todo.append(req.name)
+    runtime = {
+        norm(m.group(1))
+        for m in re.finditer(r"^([A-Za-z0-9][\w.-]*)==", (ROOT / "requirements-runtime.lock").read_text(), re.M)
+    }
+    script = (DEPLOY / "install.sh").read_text()
+    listed = re.search(r'^OPCUA_PACKAGES="([^"]+)"', script, re.M)
+    assert listed is not None
+    assert set(listed.group(1).split()) == closure - runtime
+    locked = {
+        norm(m.group(1))
+        for m in re.finditer(r"^([A-Za-z0-9][\w.-]*)==", (ROOT / "requirements.lock").read_text(), re.M)
+    }
+    assert closure - runtime <= locked
+
+
+def test_install_with_the_opcua_extra(tmp_path: Path) -> None:
+    """PHPLC_EXTRAS=opcua: asyncua and its closure at the locked versions, hash-checked, and the installed phplc
+    can build its OPC UA server's certificate (cryptography works in that venv)."""
+    pytest.importorskip("asyncua")
+    root = tmp_path / "root"
+    env = {**os.environ, "DESTDIR": str(root), "PREFIX": "/opt/phplc", "PYTHON": sys.executable, "PIP_ARGS": "",
+           "PHPLC_EXTRAS": "opcua"}  # fmt: skip
+    env.pop("PYTHONPATH", None)
+    out = subprocess.run(["sh", str(DEPLOY / "install.sh")], env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "(extra opcua)" in out.stdout
+    py = str(root / "opt" / "phplc" / "venv" / "bin" / "python")
+    code = (
+        "import asyncua, cryptography, pathlib, sys; from phplc.ops.opcua_security import ensure_server_certificate;"
+        "c, k = ensure_server_certificate(pathlib.Path(sys.argv[1]), 'urn:phplc:x', 'x'); print(asyncua.__file__)"
+    )
+    got = subprocess.run(
+        [py, "-c", code, str(tmp_path / "state")], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert got.returncode == 0 and str(root) in got.stdout, got.stderr[-2000:]
+    assert (tmp_path / "state" / "server-cert.der").stat().st_size > 500
+    bad_env = {**env, "PHPLC_EXTRAS": "nope", "DESTDIR": str(tmp_path / "r2")}
+    bad = subprocess.run(["sh", str(DEPLOY / "install.sh")], env=bad_env, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "unknown extra 'nope'" in bad.stderr
+    assert not (tmp_path / "r2").exists()  # refused before it created anything

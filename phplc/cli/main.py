@@ -91,6 +91,12 @@ def summary(cfg: Config) -> str:
             "referenced to)"
         )
     lines.append(f"  feedforward {'on' if cfg.strategy.feedforward.enabled else 'off'}; logs -> {cfg.record.directory}")
+    ua = cfg.opcua
+    if ua.enabled:
+        lines.append(
+            f"  OPC UA on {ua.host}:{ua.port}: {', '.join(ua.security_policies)}; anonymous "
+            f"{'read-only' if ua.allow_anonymous else 'refused'}"
+        )
     return "\n".join(lines)
 
 
@@ -166,6 +172,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     from .autotune import add_parser as add_autotune_parser
 
     add_autotune_parser(sub)
+
+    from .opcua import add_parser as add_opcua_parser
+
+    add_opcua_parser(sub)
     return parser
 
 
