@@ -70,6 +70,8 @@ QUALITY_STATUS = {
     Quality.EXCEPTION: "BadDeviceFailure",
 }
 MODE_WRITES = {"auto": REQUEST_AUTO, "manual": REQUEST_MANUAL, "reset": REQUEST_RESET}
+#: Alarm transitions the server may fall behind by before the oldest is dropped (counted in transitions_dropped).
+ALARM_BACKLOG = 256
 #: Alarm event severities (1–1000): what stops control highest.
 SEVERITY = {"failsafe": 900, "comm_loss": 800, "recording_failed": 600, "ph_high": 500, "ph_low": 500}
 _POLICY_TYPES = {
@@ -206,6 +208,11 @@ class OpcUaServer:
         self.clients = TrustedClients(self.trust_dir, state_dir / "crl", state_dir / "rejected")
         # Written by the scan thread only; read by the server thread.
         self._rec: dict[str, Any] | None = None
+        # Every change of the active alarms, in order, so a raise and clear within one poll still give both events
+        # (the records between polls are skipped, their transitions are not); a bounded deque, append/popleft atomic.
+        self._pub_alarms: list[str] | None = None
+        self._transitions: deque[tuple[float, list[str]]] = deque(maxlen=ALARM_BACKLOG)
+        self.transitions_dropped = 0
         self._taken = 0  # ``published`` when the server last took a record
         self.served = 0  # ... and when it had written that record into its nodes
         # The server looks for a new record this often: a quarter period (5–250 ms), so every scan is seen.
@@ -234,6 +241,12 @@ class OpcUaServer:
         self._lat[k] = rec["lat_ms"]
         self._exe[k] = rec["exec_ms"]
         self._n += 1
+        alarms = rec["alarms"]
+        if alarms != self._pub_alarms:
+            self._pub_alarms = alarms
+            if len(self._transitions) == ALARM_BACKLOG:
+                self.transitions_dropped += 1
+            self._transitions.append((float(rec["t"]), alarms))
         self._rec = rec
         self.published += 1
 
@@ -245,7 +258,13 @@ class OpcUaServer:
 
     def stop(self, timeout_s: float = 10.0) -> None:
         if self._host.stop(timeout_s):
-            self.log.info("opcua_stopped", updates=self.updates, writes=self.writes, refused=self.refused)
+            self.log.info(
+                "opcua_stopped",
+                updates=self.updates,
+                writes=self.writes,
+                refused=self.refused,
+                alarm_transitions_dropped=self.transitions_dropped,
+            )
 
     def call(self, fn: Callable[[], Any], timeout_s: float = 10.0) -> Any:
         return self._host.call(fn, timeout_s)
@@ -387,12 +406,14 @@ class OpcUaServer:
                 code = self._codes[status] = ua.StatusCode(getattr(ua.StatusCodes, status))
             await server.write_attribute_value(nid, ua.DataValue(_variant(p.kind, value), code, ts, now))
         self.updates += 1
-        await self._alarm_events(rec, ts)
+        while self._transitions:
+            t, alarms = self._transitions.popleft()
+            await self._alarm_events(alarms, datetime.fromtimestamp(self.engine.log_time_ns(t) / 1e9, UTC))
 
-    async def _alarm_events(self, rec: Mapping[str, Any], ts: datetime) -> None:
+    async def _alarm_events(self, alarms: list[str], ts: datetime) -> None:
         ua = _ua()
 
-        active = frozenset(rec["alarms"])
+        active = frozenset(alarms)
         gen = self._alarm_gen
         for name, on in [(a, True) for a in sorted(active - self._alarms)] + [
             (a, False) for a in sorted(self._alarms - active)
