@@ -266,6 +266,22 @@ class MetricsConfig(Model):
     port: int = Field(9712, ge=0, le=65535, description="TCP port (0: any free port)")
 
 
+class LiveConfig(Model):
+    """``[live]``: the live view, a Foxglove WebSocket server (phplc/ops/live.py; the extra ``phplc[live]``). Off.
+
+    The protocol authenticates no one: with ``writable`` anyone who reaches the port can change the setpoint and
+    the mode, so bind loopback and reach it over an SSH tunnel, or use a trusted network only. A config with it
+    on stays valid where the SDK is missing (a log recorded with it replays anywhere); ``phplc run`` refuses to
+    start then, naming ``pip install phplc[live]``.
+    """
+
+    enabled: bool = False
+    host: str = Field("127.0.0.1", description="bind address (loopback unless on a trusted network)")
+    port: int = Field(8765, ge=0, le=65535, description="TCP port (0: any free port)")
+    writable: bool = Field(False, description="accept setpoint and mode changes as Foxglove parameters")
+    queue_size: int = Field(4096, ge=16, le=1_000_000, description="messages waiting for the publisher; more: dropped")
+
+
 class OscillationConfig(Model):
     """``[oscillation]``: Hägglund's limit-cycle detector on the pH error and the gain back-off it drives
     (phplc/control/oscillation.py; docs/strategy.md, "Limit cycles"). Off by default."""
@@ -333,6 +349,7 @@ class Config(Model):
     operator: OperatorConfig = OperatorConfig()
     metrics: MetricsConfig = MetricsConfig()
     oscillation: OscillationConfig = OscillationConfig()
+    live: LiveConfig = LiveConfig()
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Config:

@@ -164,6 +164,7 @@ EVENT_SCHEMA: Final[dict[str, Any]] = {
         "port": _INT,
         "unit_id": _INT,
         "safe_outputs_written": _BOOL,
+        "source": {"type": "string", "description": "the door of an operator write: live (Foxglove); absent: Modbus"},
         **_TIMING,
     },
     "required": ["t", "kind"],
@@ -174,7 +175,12 @@ STATS_SCHEMA: Final[dict[str, Any]] = {
     "title": "phplc.ScanStats",
     "description": "Scan timing over the run so far (p99 over a sliding window), every scan.stats_interval_s",
     "type": "object",
-    "properties": {"t": {"type": "number"}, **_TIMING, "record_dropped": _INT},
+    "properties": {
+        "t": {"type": "number"},
+        **_TIMING,
+        "record_dropped": _INT,
+        "live_dropped": {"type": "integer", "minimum": 0, "description": "live view ([live] on): messages dropped"},
+    },
     "required": ["t", "scans", "overruns"],
 }
 

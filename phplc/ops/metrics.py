@@ -31,6 +31,7 @@ from .operator import ALARM_BITS
 
 if TYPE_CHECKING:
     from ..engine.scan import ScanEngine
+    from .live import LiveServer
 
 #: Histogram buckets, seconds: from 0.1 ms (a quiet wake-up) to seconds (an overrun at a slow period).
 TIMING_BUCKETS = (0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
@@ -39,9 +40,10 @@ TIMING_BUCKETS = (0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05,
 class MetricsExporter:
     """The metrics of one controller and the HTTP server that exposes them at ``/metrics``."""
 
-    def __init__(self, cfg: Config, engine: ScanEngine, *, version: str = "") -> None:
+    def __init__(self, cfg: Config, engine: ScanEngine, *, version: str = "", live: LiveServer | None = None) -> None:
         self.cfg = cfg
         self.engine = engine
+        self.live = live
         self.version = version
         self.host = cfg.metrics.host
         self.port = cfg.metrics.port
@@ -128,6 +130,8 @@ class _StateCollector:
             yield CounterMetricFamily(
                 "phplc_record_dropped", "Log messages that never reached a file", value=recorder.dropped
             )
+        if ex.live is not None:
+            yield from _live_metrics(ex.live)
         rec = ex.last_record
         if rec is not None:
             yield from _record_metrics(rec, cfg)
@@ -147,6 +151,15 @@ class _StateCollector:
             reconnects.add_metric([name], s.reconnects)
             up.add_metric([name], 1.0 if link_up else 0.0)
         return (requests, failures, reconnects, up)
+
+
+def _live_metrics(live: LiveServer) -> Iterable[Metric]:
+    published = CounterMetricFamily("phplc_live_published", "Messages the live view published", value=live.published)
+    dropped = CounterMetricFamily(
+        "phplc_live_dropped", "Live view messages dropped: its hand-off to the publisher was full", value=live.dropped
+    )
+    clients = GaugeMetricFamily("phplc_live_clients", "Live view clients subscribed to a channel", value=live.clients)
+    return (published, dropped, clients)
 
 
 def _f(v: Any) -> float:

@@ -217,6 +217,51 @@ def holding_values(rec: Mapping[str, Any]) -> dict[str, float]:
     }
 
 
+def check_write(cfg: Config, new: Mapping[str, float], mode: Mode) -> None:
+    """Validate one write of holding-register values (by name) in ``mode``; raises ``WriteRejected``.
+
+    The one validation of every operator door (this Modbus interface, the live view's parameters): a setpoint
+    within ``setpoint.min``–``max``, a known mode request (reset only in FAILSAFE), manual outputs 0–100 % and
+    only in MANUAL (or in the write that requests MANUAL from AUTO).
+    """
+    sp = cfg.setpoint
+    if "setpoint" in new:
+        v = new["setpoint"]
+        if not (math.isfinite(v) and sp.min <= v <= sp.max):
+            raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"setpoint {v} outside {sp.min}–{sp.max} pH")
+    request = new.get("mode_request")
+    if request is not None:
+        if request not in (REQUEST_AUTO, REQUEST_MANUAL, REQUEST_RESET):
+            raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"mode_request {request:g}: 1 auto, 2 manual, 3 reset")
+        if request == REQUEST_RESET and mode is not Mode.FAILSAFE:
+            raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"failsafe reset requested in {mode.value}")
+    manual_after = mode is Mode.MANUAL or (request == REQUEST_MANUAL and mode is Mode.AUTO)
+    for name in ("acid_valve_manual", "base_valve_manual"):
+        if name in new:
+            v = new[name]
+            if not manual_after:
+                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"{name}: manual outputs only in MANUAL, not {mode}")
+            if not (math.isfinite(v) and 0.0 <= v <= 100.0):
+                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"{name} {v} outside 0–100 %")
+
+
+#: The mode request codes by name, as the event and the live view's ``mode`` parameter spell them.
+REQUEST_NAMES = {REQUEST_AUTO: "auto", REQUEST_MANUAL: "manual", REQUEST_RESET: "reset"}
+
+
+def post_write(engine: ScanEngine, new: Mapping[str, float], rec: Mapping[str, Any], **context: Any) -> None:
+    """Post a write that ``check_write`` accepted to the scan's inbox, and record it (an ``operator_write``
+    event; ``context``: extra event fields, e.g. which door it came through)."""
+    request = new.get("mode_request")
+    mode = None if request is None else Mode.MANUAL if request == REQUEST_MANUAL else Mode.AUTO
+    manual = {line: new[f"{line}_manual"] for line in ("acid_valve", "base_valve") if f"{line}_manual" in new}
+    engine.inbox.post(setpoint=new.get("setpoint"), mode=mode, **manual)
+    fields: dict[str, Any] = {k: v for k, v in new.items() if k != "mode_request"}
+    if request is not None:
+        fields["mode_request"] = REQUEST_NAMES[int(request)]
+    engine.event(float(rec["t"]), "operator_write", mode=rec["mode"], **fields, **context)
+
+
 @dataclass
 class OperatorCounters:
     reads: int = 0
@@ -292,40 +337,12 @@ class OperatorInterface:
             if not touched or touched[-1] is not reg:
                 touched.append(reg)
         new = {r.name: r.decode(values[r.address - address : r.address - address + r.count]) for r in touched}
-        mode = Mode(rec["mode"])
-        sp = self.cfg.setpoint
-        if "setpoint" in new:
-            v = new["setpoint"]
-            if not (math.isfinite(v) and sp.min <= v <= sp.max):
-                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"setpoint {v} outside {sp.min}–{sp.max} pH")
-        request = new.get("mode_request")
-        if request is not None:
-            if request not in (REQUEST_AUTO, REQUEST_MANUAL, REQUEST_RESET):
-                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"mode_request {request:g}: 1 auto, 2 manual, 3 reset")
-            if request == REQUEST_RESET and mode is not Mode.FAILSAFE:
-                raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"failsafe reset requested in {mode.value}")
-        manual_after = mode is Mode.MANUAL or (request == REQUEST_MANUAL and mode is Mode.AUTO)
-        for name in ("acid_valve_manual", "base_valve_manual"):
-            if name in new:
-                v = new[name]
-                if not manual_after:
-                    raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"{name}: manual outputs only in MANUAL, not {mode}")
-                if not (math.isfinite(v) and 0.0 <= v <= 100.0):
-                    raise WriteRejected(ExcCodes.ILLEGAL_VALUE, f"{name} {v} outside 0–100 %")
+        check_write(self.cfg, new, Mode(rec["mode"]))
         return new
 
     def apply(self, new: Mapping[str, float], rec: Mapping[str, Any]) -> None:
         """Post an accepted write to the scan's inbox and record it."""
-        request = new.get("mode_request")
-        mode = None if request is None else Mode.MANUAL if request == REQUEST_MANUAL else Mode.AUTO
-        manual = {line: new[f"{line}_manual"] for line in ("acid_valve", "base_valve") if f"{line}_manual" in new}
-        self.engine.inbox.post(setpoint=new.get("setpoint"), mode=mode, **manual)
-        fields: dict[str, Any] = {k: v for k, v in new.items() if k != "mode_request"}
-        if request is not None:
-            fields["mode_request"] = {REQUEST_AUTO: "auto", REQUEST_MANUAL: "manual", REQUEST_RESET: "reset"}[
-                int(request)
-            ]
-        self.engine.event(float(rec["t"]), "operator_write", mode=rec["mode"], **fields)
+        post_write(self.engine, new, rec)
 
     # -- Modbus device --------------------------------------------------------------------------------------------
     def register_device(self) -> RegisterDevice:

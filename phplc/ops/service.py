@@ -22,6 +22,7 @@ from ..log.recovery import recover_directory
 from ..log.schemas import channels
 from ..log.topics import CONFIG_ATTACHMENT, METADATA_NAME
 from ..version import package_version
+from .live import LiveServer, require_sdk, start_live
 from .logsetup import MirrorToRecorder
 from .metrics import MetricsExporter
 from .notify import Notifier, ScanNotifier
@@ -64,9 +65,12 @@ class Service:
         self.notifier = Notifier.from_env()  # no-op unless systemd (or a test) set $NOTIFY_SOCKET
         self.operator: OperatorInterface | None = None
         self.metrics: MetricsExporter | None = None
+        self.live: LiveServer | None = None
 
     def start(self) -> ScanEngine:
         cfg = self.cfg
+        if cfg.live.enabled:
+            require_sdk()  # before any I/O: a missing extra is a config problem, named with its install command
         connected = self.io.start(wait_s=self.connect_wait_s)
         clock: Clock
         if cfg.scan.clock == "lockstep":
@@ -99,7 +103,7 @@ class Service:
         return self.engine
 
     def _start_interfaces(self, engine: ScanEngine) -> None:
-        """The operator interface and the metrics endpoint, each on its own thread (off by default).
+        """The operator interface, the live view and the metrics endpoint, each on its own thread (off by default).
 
         A bind failure raises (OSError) after the links are up: the caller's ``stop`` then makes everything safe.
         """
@@ -109,8 +113,13 @@ class Service:
             engine.listeners.append(self.operator.publish)
             port = self.operator.start()
             engine.event(0.0, "operator_listening", host=cfg.operator.host, port=port, unit_id=cfg.operator.unit_id)
+        if cfg.live.enabled:
+            self.live = start_live(cfg, engine)
+            if self.mirror is not None:
+                self.mirror.recorder = engine.recorder  # /log goes live too
+            engine.event(0.0, "live_listening", host=cfg.live.host, port=self.live.port)
         if cfg.metrics.enabled:
-            self.metrics = MetricsExporter(cfg, engine, version=package_version())
+            self.metrics = MetricsExporter(cfg, engine, version=package_version(), live=self.live)
             engine.listeners.append(self.metrics.update)
             port = self.metrics.start()
             engine.event(0.0, "metrics_listening", host=cfg.metrics.host, port=port)
@@ -185,6 +194,8 @@ class Service:
             files = self.recorder.files
             dropped = self.recorder.dropped
             failure = self.recorder.failed
+        if self.live is not None:
+            self.live.stop()
         self.io.close()
         try:
             if self.metrics is not None:

@@ -1,0 +1,255 @@
+"""The live view over real WebSockets: `phplc run` against the emulator (lockstep), watched by a client no one here
+wrote (@foxglove/ws-protocol's FoxgloveClient under node, tests/live_client/), compared with the run's MCAP.
+
+The client is installed by ``make setup-live-client`` (``npm ci --prefix tests/live_client``; ``make test`` and CI
+run it first). Without it these tests fail, saying so: they never skip.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import pytest
+from mcap.reader import make_reader
+
+from phplc.log.recorder import Channel
+from phplc.log.topics import EVENT_TOPIC, LOG_TOPIC, SCAN_TOPIC, STATS_TOPIC
+from phplc.ops.live import LiveServer, LiveTee, _Listener
+from plant_emulator.tools.process import EmulatorProcess
+
+from .conftest import ROOT
+
+CLIENT_DIR = ROOT / "tests" / "live_client"
+CLIENT = CLIENT_DIR / "client.mjs"
+N_SCANS = 40
+
+
+def node() -> str:
+    exe = shutil.which("node")
+    if exe is None:
+        pytest.fail("node is not on PATH: the live view's tests need node (v18 or later) and `make setup-live-client`")
+    if not (CLIENT_DIR / "node_modules" / "@foxglove" / "ws-protocol").is_dir():
+        pytest.fail(
+            "tests/live_client/node_modules is missing: run `make setup-live-client` (npm ci in tests/live_client)"
+        )
+    return exe
+
+
+@dataclass
+class LiveRun:
+    """A `phplc run` child with the live view on, its stderr drained by a thread."""
+
+    proc: subprocess.Popen[str]
+    log_dir: Path
+    port: int = 0
+    stderr: list[str] = field(default_factory=list)
+
+    def stop(self) -> str:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(timeout=30)
+        return "".join(self.stderr)
+
+    def mcap(self) -> Path:
+        [path] = sorted(self.log_dir.glob("pilot-*.mcap"))
+        return path
+
+
+@pytest.fixture
+def live_run(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[LiveRun]:
+    """`phplc run` (lockstep, no duration: stopped by SIGTERM) with ``[live]`` on port 0; ``writable`` by marker."""
+    writable = bool(getattr(request, "param", False))
+    with EmulatorProcess("--lockstep") as emulator:
+        text = (ROOT / "config" / "emulator.toml").read_text().replace("port = 5020", f"port = {emulator.port}")
+        text = text.replace("stats_interval_s = 60.0", "stats_interval_s = 1.0")
+        text += f"\n[live]\nenabled = true\nport = 0\nwritable = {'true' if writable else 'false'}\n"
+        config = tmp_path / "phplc.toml"
+        config.write_text(text)
+        log_dir = tmp_path / "logs"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "phplc.cli", "run", "--config", str(config), "--log-dir", str(log_dir)],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        run = LiveRun(proc, log_dir)
+        found = threading.Event()
+
+        def drain() -> None:
+            assert proc.stderr is not None
+            for line in proc.stderr:
+                run.stderr.append(line)
+                if not found.is_set() and '"live_listening"' in line:
+                    run.port = int(json.loads(line)["port"])
+                    found.set()
+
+        threading.Thread(target=drain, daemon=True).start()
+        try:
+            assert found.wait(60), "phplc did not report live_listening:\n" + "".join(run.stderr)
+            yield run
+        finally:
+            run.stop()
+
+
+def client(port: int, *args: str, timeout_s: float = 60.0) -> list[dict[str, Any]]:
+    out = subprocess.run(
+        [node(), str(CLIENT), f"ws://127.0.0.1:{port}", *args, "--timeout", str(timeout_s - 10)],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+    lines = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
+    assert out.returncode == 0, f"client failed ({out.returncode}): {lines[-3:]} {out.stderr[-2000:]}"
+    return lines
+
+
+def mcap_messages(path: Path) -> tuple[dict[str, tuple[str, bytes]], list[tuple[str, int, bytes]]]:
+    """(schemas by topic: (name, data)), and every message as (topic, log time, raw bytes), from the file itself."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        schemas = {
+            c.topic: (summary.schemas[c.schema_id].name, summary.schemas[c.schema_id].data)
+            for c in summary.channels.values()
+        }
+        messages = [(c.topic, m.log_time, bytes(m.data)) for _, c, m in reader.iter_messages(log_time_order=False)]
+    return schemas, messages
+
+
+def test_live_scans_are_the_mcaps_scans_byte_for_byte(live_run: LiveRun) -> None:
+    lines = client(live_run.port, "--topic", SCAN_TOPIC, "--count", str(N_SCANS))
+    stderr = live_run.stop()
+    assert live_run.proc.returncode == 0, stderr
+    opened = next(line for line in lines if line["event"] == "open")
+    assert opened["protocol"] == "foxglove.sdk.v1"
+    received = [line for line in lines if line["event"] == "message"]
+    assert len(received) == N_SCANS and all(line["topic"] == SCAN_TOPIC for line in received)
+    scans = [json.loads(line["data"])["scan"] for line in received]
+    assert scans == list(range(scans[0], scans[0] + N_SCANS)), "not consecutive"
+
+    schemas, messages = mcap_messages(live_run.mcap())
+    logged = {json.loads(data)["scan"]: (t, data) for topic, t, data in messages if topic == SCAN_TOPIC}
+    for line in received:
+        t, data = logged[json.loads(line["data"])["scan"]]
+        assert line["data"].encode() == data  # the same bytes: one record, one encoder
+        assert int(line["log_time"]) == t
+    # Every channel advertised with the file's schema, so the shipped layout reads a live connection as it reads
+    # the file (tests/test_foxglove.py checks the layout against the file's schemas).
+    advertised = {line["topic"]: line for line in lines if line["event"] == "advertise"}
+    assert set(advertised) == {SCAN_TOPIC, EVENT_TOPIC, STATS_TOPIC, LOG_TOPIC} == set(schemas)
+    for topic, (name, data) in schemas.items():
+        ad = advertised[topic]
+        assert (ad["schemaName"], ad["schemaEncoding"], ad["encoding"]) == (name, "jsonschema", "json")
+        assert json.loads(ad["schema"]) == json.loads(data)
+    stats = [json.loads(data) for topic, _, data in messages if topic == STATS_TOPIC]
+    assert stats and all(s["live_dropped"] == 0 for s in stats), (len(logged), stats)
+
+
+def _response(lines: list[dict[str, Any]], n: int) -> dict[str, Any]:
+    [reply] = [line for line in lines if line["event"] == "parameterValues" and line["id"] == f"set-{n}"]
+    return {p["name"]: p["value"] for p in reply["parameters"]}
+
+
+def _events(path: Path, kind: str) -> list[dict[str, Any]]:
+    _, messages = mcap_messages(path)
+    out = [json.loads(data) for topic, _, data in messages if topic == EVENT_TOPIC]
+    return [e for e in out if e["kind"] == kind]
+
+
+def test_parameter_writes_are_refused_when_not_writable(live_run: LiveRun) -> None:
+    lines = client(live_run.port, "--count", "3", "--set", '{"setpoint": 7.5}', "--set", '{"mode": "manual"}')
+    stderr = live_run.stop()
+    first, second = _response(lines, 0), _response(lines, 1)
+    assert first["setpoint"] == 7.0 and second["mode"] == "auto"  # what is in force, unchanged
+    statuses = [line["message"] for line in lines if line["event"] == "status"]
+    assert len(statuses) == 2 and all("read-only" in s for s in statuses)
+    assert _events(live_run.mcap(), "operator_write") == []
+    assert _events(live_run.mcap(), "operator_request") == []
+    assert stderr.count('"live_write_refused"') == 2
+
+
+@pytest.mark.parametrize("live_run", [True], indirect=True, ids=["writable"])
+def test_parameter_writes_are_validated_when_writable(live_run: LiveRun) -> None:
+    sets = ('{"setpoint": 7.5}', '{"setpoint": 20}', '{"mode": "reset"}', '{"mode": "manual"}', '{"bogus": 1}')
+    lines = client(live_run.port, "--count", "3", *(a for s in sets for a in ("--set", s)))
+    stderr = live_run.stop()
+    assert live_run.proc.returncode == 0, stderr
+    assert _response(lines, 0)["setpoint"] == 7.5  # accepted
+    assert _response(lines, 1)["setpoint"] != 20  # out of range (2–12): refused
+    assert _response(lines, 2)["mode"] == "auto"  # a failsafe reset outside FAILSAFE: refused
+    statuses = [line["message"] for line in lines if line["event"] == "status"]
+    assert len(statuses) == 3
+    assert "outside 2.0–12.0" in statuses[0] and "failsafe reset" in statuses[1] and "bogus" in statuses[2]
+    writes = _events(live_run.mcap(), "operator_write")
+    assert [(w.get("setpoint"), w.get("mode_request"), w["source"]) for w in writes] == [
+        (7.5, None, "live"),
+        (None, "manual", "live"),
+    ]
+    _, messages = mcap_messages(live_run.mcap())
+    scans = [json.loads(data) for topic, _, data in messages if topic == SCAN_TOPIC]
+    assert scans[-1]["sp_target"] == 7.5 and scans[-1]["mode"] == "manual"  # both reached the scan
+    assert stderr.count('"live_write_refused"') == 3
+
+
+def test_a_missing_sdk_is_named_with_its_install_command(tmp_path: Path) -> None:
+    shadow = tmp_path / "shadow"
+    shadow.mkdir()
+    (shadow / "foxglove.py").write_text("raise ImportError('no foxglove here')\n")
+    text = (ROOT / "config" / "emulator.toml").read_text() + "\n[live]\nenabled = true\n"
+    config = tmp_path / "phplc.toml"
+    config.write_text(text)
+    out = subprocess.run(
+        [sys.executable, "-m", "phplc.cli", "run", "--config", str(config), "--log-dir", str(tmp_path / "logs")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "PYTHONPATH": f"{shadow}{os.pathsep}{ROOT}"},
+    )
+    assert out.returncode == 2, out.stderr
+    assert "live.enabled" in out.stderr and "pip install phplc[live]" in out.stderr
+    assert not list((tmp_path / "logs").glob("*.mcap"))  # refused before anything ran
+
+
+def test_the_hand_off_is_bounded_and_counts_drops_into_stats() -> None:
+    """The scan's side without a server: no subscriber, nothing queued; a full hand-off drops and counts."""
+    channels = [Channel(SCAN_TOPIC, "phplc.Scan", {"type": "object"}), Channel(STATS_TOPIC, "s", {"type": "object"})]
+    live = LiveServer(channels, queue_size=16)
+    assert live.write(SCAN_TOPIC, 1, {"scan": 0}) is False and live.dropped == 0  # nobody is watching
+    _Listener(live).on_subscribe(SimpleNamespace(id=1), SimpleNamespace(topic=SCAN_TOPIC))  # type: ignore[arg-type]
+    _Listener(live).on_subscribe(SimpleNamespace(id=1), SimpleNamespace(topic=STATS_TOPIC))  # type: ignore[arg-type]
+    assert live.clients == 1
+    accepted = [live.write(SCAN_TOPIC, i, {"scan": i}) for i in range(20)]
+    assert accepted == [True] * 16 + [False] * 4 and live.dropped == 4
+
+    class Sink:
+        def __init__(self) -> None:
+            self.got: list[tuple[str, dict[str, Any]]] = []
+            self.dropped = 0
+
+        def write(self, topic: str, log_time_ns: int, message: Any) -> bool:
+            self.got.append((topic, message))
+            return True
+
+        def poll_failure(self) -> str | None:
+            return None
+
+    sink = Sink()
+    tee = LiveTee(sink, live)
+    assert tee.write(STATS_TOPIC, 5, {"t": 1.0, "scans": 10, "overruns": 0}) is True
+    assert sink.got == [(STATS_TOPIC, {"t": 1.0, "scans": 10, "overruns": 0, "live_dropped": 4})]
+    assert live.dropped == 5  # the stats message found the hand-off full too
