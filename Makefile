@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup lock test-newest run test test-fast lint typecheck check bench bench-smoke ph7-study control-study hold-study feed-step-bound experiments clean
+.PHONY: setup lock test-newest run test test-fast lint typecheck check bench bench-smoke setup-live-client ph7-study control-study hold-study feed-step-bound experiments clean
 
 # Everything from the hashed lock (requirements.lock: pip itself, the build backend, every runtime and dev
 # dependency, exact versions), then the project alone with --no-deps: nothing is resolved on a new box.
@@ -45,7 +45,16 @@ test-newest:
 run: $(STAMP)
 	$(BIN)/python -m phplc.demo
 
-test: $(STAMP)
+## The live view's test client (tests/live_client: @foxglove/ws-protocol and ws, exact versions from its
+## package-lock.json with their integrity hashes); needs node and npm. tests/test_live.py fails without it.
+LIVE_CLIENT := tests/live_client/node_modules/.package-lock.json
+$(LIVE_CLIENT): tests/live_client/package-lock.json tests/live_client/package.json
+	npm ci --prefix tests/live_client --no-audit --no-fund
+	touch $(LIVE_CLIENT)
+
+setup-live-client: $(LIVE_CLIENT)
+
+test: $(STAMP) $(LIVE_CLIENT)
 	$(BIN)/pytest -q
 
 ## The unit tests only (pure blocks, plant model, tags, import graph: no servers, no subprocesses), for the
@@ -64,11 +73,11 @@ typecheck: $(STAMP)
 check: lint typecheck test
 
 ## Benchmarks: medians of repeated runs, side by side, flat JSON in bench/results.json.
-bench: $(STAMP)
+bench: $(STAMP) $(LIVE_CLIENT)
 	$(BIN)/python bench/run.py
 
 ## The same at tiny sizes, so the benchmarks cannot rot (asserts nothing about speed).
-bench-smoke: $(STAMP)
+bench-smoke: $(STAMP) $(LIVE_CLIENT)
 	$(BIN)/python bench/run.py --quick
 	$(BIN)/python bench/ph7_study.py --quick
 	$(BIN)/python bench/control_study.py --quick

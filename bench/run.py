@@ -14,6 +14,7 @@ import bench_chemistry  # noqa: E402
 import bench_control  # noqa: E402
 import bench_emulator  # noqa: E402
 import bench_fuzzy  # noqa: E402
+import bench_live  # noqa: E402
 import bench_plant  # noqa: E402
 import bench_record  # noqa: E402
 import bench_scan  # noqa: E402
@@ -22,7 +23,7 @@ import bench_scan  # noqa: E402
 def main() -> int:
     quick = "--quick" in sys.argv
     results: dict[str, float | str] = {"quick": str(quick), "python": platform.python_version()}
-    for module in (bench_chemistry, bench_control, bench_plant, bench_fuzzy, bench_record, bench_emulator, bench_scan):
+    for module in (bench_chemistry, bench_control, bench_plant, bench_fuzzy, bench_record, bench_emulator, bench_scan, bench_live):
         results.update(module.run(quick))
     out = HERE / ("results-quick.json" if quick else "results.json")
     out.write_text(json.dumps(results, indent=2) + "\n")

@@ -1,12 +1,13 @@
 // A Foxglove WebSocket client for tests/test_live.py: @foxglove/ws-protocol's FoxgloveClient over the `ws` package.
 //
-// node client.mjs URL --topic /scan --count N [--set JSON]... [--timeout S]
+// node client.mjs URL --topic /scan --count N [--set JSON]... [--timeout S] [--quiet]
 //
 // Subscribes to --topic, prints every message on it as a JSON line {"event": "message", "topic", "log_time",
 // "data"} (data: the payload as text, byte for byte) until --count have arrived; each --set (a JSON object of
 // parameter values) is sent as one setParameters request after the first message, one at a time, and the server's
 // answer printed as {"event": "parameterValues", ...}. Also prints "open" (with the negotiated subprotocol),
-// "serverInfo", "advertise" (every channel, with its schema) and "status" lines. Exit 0 when done, 1 on error or timeout.
+// "serverInfo", "advertise" (every channel, with its schema) and "status" lines. --quiet: no message lines (the
+// bench's client, bench/bench_live.py). Exit 0 when done, 1 on error or timeout.
 import wsProtocol from "@foxglove/ws-protocol"; // CommonJS: no named exports under ESM
 
 import WebSocket from "ws";
@@ -18,9 +19,14 @@ const url = args.shift();
 let topic = "/scan";
 let count = 10;
 let timeoutS = 30;
+let quiet = false;
 const sets = [];
 while (args.length) {
   const flag = args.shift();
+  if (flag === "--quiet") {
+    quiet = true;
+    continue;
+  }
   const value = args.shift();
   if (flag === "--topic") topic = value;
   else if (flag === "--count") count = Number(value);
@@ -81,7 +87,7 @@ client.on("message", ({ subscriptionId, timestamp, data }) => {
   const name = subscriptions.get(subscriptionId);
   if (name === undefined || received >= count) return;
   received += 1;
-  print({ event: "message", topic: name, log_time: timestamp.toString(), data: decoder.decode(data) });
+  if (!quiet) print({ event: "message", topic: name, log_time: timestamp.toString(), data: decoder.decode(data) });
   sendNextSet();
   maybeDone();
 });

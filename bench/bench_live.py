@@ -1,0 +1,152 @@
+"""The live view's cost on the scan path: lockstep scans against the emulator process with the live view off, on
+with no client, and on with one client subscribed to /scan (tests/live_client's FoxgloveClient under node), in
+interleaved blocks of one service, side by side.
+
+The cost is the median block's time per scan minus the median with the live view off: what the scan thread pays
+for the tee's hand-off, and for the publisher thread's encoding and the SDK's sending competing with it for the
+GIL and the two cores (the client too runs on this box). Targets: ≤ 10 µs with no client, ≤ 20 µs with one.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import structlog  # noqa: E402
+
+from phplc.config import Config, load_config, parse_config  # noqa: E402
+from phplc.ops.live import LiveTee  # noqa: E402
+from phplc.ops.service import Service  # noqa: E402
+from plant_emulator.tools.process import EmulatorProcess  # noqa: E402
+
+CLIENT = ROOT / "tests" / "live_client" / "client.mjs"
+
+
+def config(port: int, log_dir: Path) -> Config:
+    data = load_config(ROOT / "config" / "emulator.toml").model_dump(mode="json")
+    data["devices"][0]["port"] = port
+    data["record"]["directory"] = str(log_dir)
+    data["scan"]["stats_interval_s"] = 1e6
+    data["live"] = {"enabled": True, "port": 0}
+    return parse_config(data, "bench")
+
+
+def _client(port: int) -> subprocess.Popen[bytes]:
+    node = shutil.which("node")
+    if node is None or not (CLIENT.parent / "node_modules").is_dir():
+        raise SystemExit("bench_live needs node and the live view's client: make setup-live-client")
+    url = f"ws://127.0.0.1:{port}"
+    args = [node, str(CLIENT), url, "--topic", "/scan", "--count", "1000000000", "--timeout", "3600", "--quiet"]
+    return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _wait(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError("the live client did not (un)subscribe in time")
+        time.sleep(0.02)
+
+
+class Timed:
+    """A recorder (or the tee) with a stopwatch on ``write``: ns spent in it since the last ``take``."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.ns = 0
+
+    def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any]) -> bool:
+        t0 = time.perf_counter_ns()
+        ok: bool = self.inner.write(topic, log_time_ns, message)
+        self.ns += time.perf_counter_ns() - t0
+        return ok
+
+    def poll_failure(self) -> str | None:
+        failure: str | None = self.inner.poll_failure()
+        return failure
+
+    @property
+    def dropped(self) -> int:
+        return int(self.inner.dropped)
+
+    def take(self) -> int:
+        ns, self.ns = self.ns, 0
+        return ns
+
+
+def run(quick: bool = False) -> dict[str, float]:
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(40))
+    work = Path(tempfile.mkdtemp(prefix="phplc-bench-live-"))
+    with EmulatorProcess("--lockstep") as emu:
+        svc = Service(config(emu.port, work))
+        engine = svc.start()
+        live = svc.live
+        tee = engine.recorder
+        assert live is not None and isinstance(tee, LiveTee) and tee.recorder is not None
+        recorder = Timed(tee.recorder)  # the recorder's part of every write ...
+        tee.recorder = recorder
+        timed_tee = Timed(tee)  # ... and the tee's whole: the live view's part is the difference
+        n = 200 if quick else 1000
+        states = ("off", "no_client", "one_client")
+        wall: dict[str, list[float]] = {s: [] for s in states}
+        cpu: dict[str, list[float]] = {s: [] for s in states}
+        live_ns: dict[str, list[int]] = {s: [] for s in states[1:]}
+        published = 0
+        for _ in range(3 if quick else 15):  # short interleaved blocks: the box's other load falls on all three
+            for state in states:
+                client = None
+                engine.recorder = recorder if state == "off" else timed_tee
+                if state == "one_client":
+                    client = _client(live.port)
+                    _wait(lambda: "/scan" in live.subscribed)
+                before = live.published + live.dropped
+                for _ in range(n):
+                    c0, t0 = time.thread_time(), time.perf_counter()
+                    engine.scan_once()
+                    wall[state].append(time.perf_counter() - t0)
+                    cpu[state].append(time.thread_time() - c0)
+                    if state != "off":
+                        live_ns[state].append(timed_tee.take() - recorder.take())
+                    else:
+                        recorder.take()
+                if client is not None:
+                    _wait(lambda b=before: live.published + live.dropped - b >= n)  # all published (or dropped)
+                    published += live.published - before
+                    client.terminate()
+                    client.wait(10)
+                    _wait(lambda: not live.subscribed)
+        engine.recorder = tee
+        svc.stop()
+    out: dict[str, float] = {
+        # The scan thread's time in the live view's code per scan (the tee's hand-off of /scan and the scan's
+        # events; the stopwatch's own ~0.1 µs included), median over every scan of the state's blocks.
+        "live_scan_cost_us_no_client": statistics.median(live_ns["no_client"]) / 1e3,  # target ≤ 10
+        "live_scan_cost_us_one_client": statistics.median(live_ns["one_client"]) / 1e3,  # target ≤ 20
+        "live_scan_cost_us_one_client_p99": _p99(live_ns["one_client"]) / 1e3,
+    }
+    for state in states:  # whole scans, side by side: what the publisher thread and the client cost the scan
+        out[f"live_scan_wall_us_{state}"] = statistics.median(wall[state]) * 1e6
+        out[f"live_scan_cpu_us_{state}"] = statistics.median(cpu[state]) * 1e6
+    out["live_published_one_client"] = float(published)
+    out["live_dropped"] = float(live.dropped)
+    return out
+
+
+def _p99(values: list[int]) -> float:
+    ordered = sorted(values)
+    return float(ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))])
+
+
+if __name__ == "__main__":
+    print(json.dumps(run("--quick" in sys.argv), indent=2))
