@@ -23,7 +23,16 @@ import bench_scan  # noqa: E402
 def main() -> int:
     quick = "--quick" in sys.argv
     results: dict[str, float | str] = {"quick": str(quick), "python": platform.python_version()}
-    for module in (bench_chemistry, bench_control, bench_plant, bench_fuzzy, bench_record, bench_emulator, bench_scan, bench_live):
+    for module in (
+        bench_chemistry,
+        bench_control,
+        bench_plant,
+        bench_fuzzy,
+        bench_record,
+        bench_emulator,
+        bench_scan,
+        bench_live,
+    ):
         results.update(module.run(quick))
     out = HERE / ("results-quick.json" if quick else "results.json")
     out.write_text(json.dumps(results, indent=2) + "\n")
