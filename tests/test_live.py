@@ -253,3 +253,50 @@ def test_the_hand_off_is_bounded_and_counts_drops_into_stats() -> None:
     assert tee.write(STATS_TOPIC, 5, {"t": 1.0, "scans": 10, "overruns": 0}) is True
     assert sink.got == [(STATS_TOPIC, {"t": 1.0, "scans": 10, "overruns": 0, "live_dropped": 4})]
     assert live.dropped == 5  # the stats message found the hand-off full too
+
+
+def test_replay_play_live_serves_a_recorded_run_as_it_was_recorded(tmp_path: Path) -> None:
+    """`phplc replay --play --live` of a lockstep run: the client gets consecutive scans, the file's bytes, the file's
+    log times, and every channel with the file's schema."""
+    with EmulatorProcess("--lockstep") as emulator:
+        text = (ROOT / "config" / "emulator.toml").read_text().replace("port = 5020", f"port = {emulator.port}")
+        config = tmp_path / "phplc.toml"
+        config.write_text(text)
+        log_dir = tmp_path / "logs"
+        cmd = [sys.executable, "-m", "phplc.cli", "run", "--config", str(config), "--duration", "60"]
+        done = subprocess.run([*cmd, "--log-dir", str(log_dir)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+    [log] = sorted(log_dir.glob("pilot-*.mcap"))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "phplc.cli", "replay", str(log), "--play", "--live", "127.0.0.1:0", "--rate", "10"],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        assert proc.stderr is not None
+        line = proc.stderr.readline()
+        assert "serving" in line and "ws://127.0.0.1:" in line, line
+        port = int(line.split("ws://127.0.0.1:")[1].split()[0])
+        lines = client(port, "--topic", SCAN_TOPIC, "--count", "30")
+        _, rest = proc.communicate(timeout=60)
+        assert proc.returncode == 0, rest
+        assert "live playback ended" in rest
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    received = [line for line in lines if line["event"] == "message"]
+    scans = [json.loads(line["data"])["scan"] for line in received]
+    assert len(scans) == 30 and scans == list(range(scans[0], scans[0] + 30))
+    schemas, messages = mcap_messages(log)
+    logged = {json.loads(data)["scan"]: (t, data) for topic, t, data in messages if topic == SCAN_TOPIC}
+    for line in received:
+        t, data = logged[json.loads(line["data"])["scan"]]
+        assert line["data"].encode() == data and int(line["log_time"]) == t
+    advertised = {line["topic"]: line for line in lines if line["event"] == "advertise"}
+    assert set(advertised) == set(schemas)
+    for topic, (name, data) in schemas.items():
+        assert advertised[topic]["schemaName"] == name and json.loads(advertised[topic]["schema"]) == json.loads(data)

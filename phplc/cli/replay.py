@@ -6,7 +6,8 @@ demands the logged outputs bit for bit: that is the promise of the functional co
 runs the same inputs through another config; that is open loop (the plant's response to the other outputs is not
 in the log), so it tells what the blocks would have computed, not how the plant would have gone. ``--play`` serves
 the logged raw input registers as a Modbus TCP device at the logged timing, so another controller or an HMI can be
-tested against recorded data.
+tested against recorded data; ``--play --live [HOST:]PORT`` serves the log instead as a live Foxglove source (the
+WebSocket ``phplc run``'s live view serves), so a recorded run shows in Foxglove as it did live.
 
 Several files of one run (rotation) may be given in order; they are read as one log.
 """
@@ -22,6 +23,7 @@ from types import FrameType
 from typing import Any, Final
 
 from ..log.topics import CONFIG_ATTACHMENT
+from ..replay.liveplay import LivePlayback, parse_address
 from ..replay.log import Log, ReplayError, load_other_config, open_log
 from ..replay.playback import Playback
 from ..replay.plot import plot
@@ -53,6 +55,11 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--port", type=int, default=5020, help="playback port (default 5020; 0: any free port)")
     p.add_argument("--loop", action="store_true", help="playback: start over at the end of the log")
     p.add_argument("--device", help="playback: which device of the logged config to serve (default: the first)")
+    p.add_argument(
+        "--live",
+        metavar="[HOST:]PORT",
+        help="playback: serve the log as a live Foxglove source (WebSocket) instead of a Modbus device",
+    )
     p.set_defaults(func=cmd_replay)
 
 
@@ -69,9 +76,12 @@ def _emit(args: argparse.Namespace, obj: dict[str, Any], text: str) -> None:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    play_only = [o for o in ("rate", "host", "port", "loop", "device") if getattr(args, o) != _DEFAULTS[o]]
+    play_only = [o for o in ("rate", "host", "port", "loop", "device", "live") if getattr(args, o) != _DEFAULTS[o]]
     if play_only and not args.play:
         raise ReplayError(f"--{play_only[0]} only goes with --play")
+    modbus_only = [o for o in ("host", "port", "device") if getattr(args, o) != _DEFAULTS[o]]
+    if args.live is not None and modbus_only:
+        raise ReplayError(f"--{modbus_only[0]} is the Modbus device's; --live serves no Modbus device")
     if (args.start is not None or args.end is not None) and not args.plot:
         raise ReplayError("--start/--end only go with --plot")
     log = open_log(args.log, progress=sys.stderr.isatty())
@@ -96,11 +106,18 @@ def _replay(args: argparse.Namespace) -> int:
         n = plot(log, args.plot, start=args.start, end=args.end, what_if_result=w)
         _emit(args, {"action": "plot", "path": str(args.plot), "scans": n}, f"plot: {n} scans -> {args.plot}")
     if args.play:
-        _play(args, log)
+        (_play_live if args.live is not None else _play)(args, log)
     return status
 
 
-_DEFAULTS: Final[dict[str, Any]] = {"rate": 1.0, "host": "127.0.0.1", "port": 5020, "loop": False, "device": None}
+_DEFAULTS: Final[dict[str, Any]] = {
+    "rate": 1.0,
+    "host": "127.0.0.1",
+    "port": 5020,
+    "loop": False,
+    "device": None,
+    "live": None,
+}
 
 
 def _play(args: argparse.Namespace, log: Log) -> None:
@@ -134,6 +151,42 @@ def _play(args: argparse.Namespace, log: Log) -> None:
             raise ReplayError(f"{log.paths[0]}: playback failed: {type(pb.error).__name__}: {pb.error}")
         print(
             f"phplc replay: playback ended after {pb.scans_served} scans ({pb.reads} reads, {pb.writes} writes)",
+            file=sys.stderr,
+        )
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _play_live(args: argparse.Namespace, log: Log) -> None:
+    host, port = parse_address(args.live)
+    pb = LivePlayback(dataclasses.replace(log, progress=False), host=host, port=port, rate=args.rate, loop=args.loop)
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        pb.stop()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        bound = pb.start()
+        print(
+            f"phplc replay: serving {log.name} live (Foxglove WebSocket) on ws://{pb.host}:{bound} at ×{pb.rate:g}"
+            f"{', looping' if pb.loop else ''}: {', '.join(pb.topics)}",
+            file=sys.stderr,
+            flush=True,
+        )
+        tty = sys.stderr.isatty()
+        while not pb.wait(0.25):
+            if tty:
+                sys.stderr.write(f"\rplayed {pb.messages_played} messages\x1b[K")
+                sys.stderr.flush()
+        if tty:
+            sys.stderr.write("\n")
+        pb.join(5.0)
+        if pb.error is not None:
+            raise ReplayError(f"{log.paths[0]}: live playback failed: {type(pb.error).__name__}: {pb.error}")
+        print(
+            f"phplc replay: live playback ended after {pb.messages_played} messages "
+            f"({pb.server.published} published to clients)",
             file=sys.stderr,
         )
     finally:

@@ -37,11 +37,14 @@ from mcap.stream_reader import breakup_chunk
 __all__ = [
     "MAGIC",
     "LoggedMessage",
+    "RawChannel",
     "Scanner",
     "is_finished",
     "is_finished_file",
     "iter_messages",
+    "iter_raw",
     "open_read",
+    "raw_channels",
     "read_attachments",
     "read_metadata",
 ]
@@ -156,6 +159,55 @@ def iter_messages(path: str | os.PathLike[str], topics: Iterable[str] | str | No
                 topic = channels.get(record.channel_id)
                 if topic is not None:
                     yield LoggedMessage(topic, record.log_time, json.loads(record.data), record.sequence)
+
+
+@dataclass(frozen=True, slots=True)
+class RawChannel:
+    """A channel as the file declares it: topic, schema name and the schema's bytes (JSON Schema for phplc's)."""
+
+    topic: str
+    schema_name: str
+    schema: bytes
+
+
+def _raw_records(f: BinaryIO) -> Iterator[RawChannel | tuple[RawChannel, int, bytes]]:
+    """Each JSON channel as it is declared, and each of its messages as (channel, log time ns, payload bytes)."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, RawChannel | None] = {}
+    for record in Scanner(f, wanted=frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE}), chunks=True):
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            schema = schemas.get(record.schema_id)
+            if schema is not None and record.message_encoding == "json":
+                channels[record.id] = raw = RawChannel(record.topic, schema.name, bytes(schema.data))
+                yield raw
+            else:
+                channels[record.id] = None
+        elif isinstance(record, Message):
+            channel = channels.get(record.channel_id)
+            if channel is not None:
+                yield channel, record.log_time, bytes(record.data)
+
+
+def iter_raw(path: str | os.PathLike[str]) -> Iterator[tuple[RawChannel, int, bytes]]:
+    """(channel, log time ns, payload bytes) of every JSON message in file order, undecoded: ``replay --live``
+    publishes them as they are. Finished or unfinished files alike, as :func:`iter_messages`."""
+    with open_read(path) as f:
+        for item in _raw_records(f):
+            if isinstance(item, tuple):
+                yield item
+
+
+def raw_channels(path: str | os.PathLike[str]) -> list[RawChannel]:
+    """The JSON channels a file declares before its first message (the recorder declares all of them there)."""
+    found: list[RawChannel] = []
+    with open_read(path) as f:
+        for item in _raw_records(f):
+            if isinstance(item, tuple):
+                break
+            found.append(item)
+    return found
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:

@@ -125,6 +125,11 @@ class LiveServer:
         return self._dropped
 
     @property
+    def queued(self) -> int:
+        """Messages waiting for the publisher thread."""
+        return len(self._queue)
+
+    @property
     def subscribed(self) -> frozenset[str]:
         return self._live
 
