@@ -2,9 +2,13 @@
 with no client, and on with one client subscribed to /scan (tests/live_client's FoxgloveClient under node), in
 interleaved blocks of one service, side by side.
 
-The cost is the median block's time per scan minus the median with the live view off: what the scan thread pays
-for the tee's hand-off, and for the publisher thread's encoding and the SDK's sending competing with it for the
-GIL and the two cores (the client too runs on this box). Targets: ≤ 10 µs with no client, ≤ 20 µs with one.
+``live_scan_cost_us_*`` is the scan thread's time in the live view's code per scan (the tee's hand-off of /scan
+and of the scan's events; stopwatches around the tee and around the recorder behind it, the difference per scan),
+median over every scan of the state's blocks: targets ≤ 10 µs with no client, ≤ 20 µs with one.
+``live_stopwatch_us_off`` is the same measure with a bare pass-through in the tee's place (the stopwatches' own
+share of it). ``live_scan_wall_us_*`` and ``live_scan_cpu_us_*`` are whole scans (median wall and scan-thread CPU
+time) side by side: they also carry what the publisher thread, the SDK's threads and the client (on this box
+too) take from the scan through the GIL and the cores, and on a shared 2-core box the other load's noise.
 """
 
 from __future__ import annotations
@@ -85,6 +89,23 @@ class Timed:
         return ns
 
 
+class Passthrough:
+    """Stands where the tee stands, doing nothing but calling the recorder: the stopwatch's own cost."""
+
+    def __init__(self, inner: Timed) -> None:
+        self.inner = inner
+
+    def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any]) -> bool:
+        return self.inner.write(topic, log_time_ns, message)
+
+    def poll_failure(self) -> str | None:
+        return self.inner.poll_failure()
+
+    @property
+    def dropped(self) -> int:
+        return self.inner.dropped
+
+
 def run(quick: bool = False) -> dict[str, float]:
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(40))
     work = Path(tempfile.mkdtemp(prefix="phplc-bench-live-"))
@@ -97,16 +118,18 @@ def run(quick: bool = False) -> dict[str, float]:
         recorder = Timed(tee.recorder)  # the recorder's part of every write ...
         tee.recorder = recorder
         timed_tee = Timed(tee)  # ... and the tee's whole: the live view's part is the difference
+        timed_off = Timed(Passthrough(recorder))  # live off: the same two stopwatches around a bare call
         n = 200 if quick else 1000
         states = ("off", "no_client", "one_client")
         wall: dict[str, list[float]] = {s: [] for s in states}
         cpu: dict[str, list[float]] = {s: [] for s in states}
-        live_ns: dict[str, list[int]] = {s: [] for s in states[1:]}
+        live_ns: dict[str, list[int]] = {s: [] for s in states}
         published = 0
         for _ in range(3 if quick else 15):  # short interleaved blocks: the box's other load falls on all three
             for state in states:
                 client = None
-                engine.recorder = recorder if state == "off" else timed_tee
+                outer = timed_off if state == "off" else timed_tee
+                engine.recorder = outer
                 if state == "one_client":
                     client = _client(live.port)
                     _wait(lambda: "/scan" in live.subscribed)
@@ -116,10 +139,7 @@ def run(quick: bool = False) -> dict[str, float]:
                     engine.scan_once()
                     wall[state].append(time.perf_counter() - t0)
                     cpu[state].append(time.thread_time() - c0)
-                    if state != "off":
-                        live_ns[state].append(timed_tee.take() - recorder.take())
-                    else:
-                        recorder.take()
+                    live_ns[state].append(outer.take() - recorder.take())
                 if client is not None:
                     _wait(lambda b=before: live.published + live.dropped - b >= n)  # all published (or dropped)
                     published += live.published - before
@@ -134,6 +154,7 @@ def run(quick: bool = False) -> dict[str, float]:
         "live_scan_cost_us_no_client": statistics.median(live_ns["no_client"]) / 1e3,  # target ≤ 10
         "live_scan_cost_us_one_client": statistics.median(live_ns["one_client"]) / 1e3,  # target ≤ 20
         "live_scan_cost_us_one_client_p99": _p99(live_ns["one_client"]) / 1e3,
+        "live_stopwatch_us_off": statistics.median(live_ns["off"]) / 1e3,  # the same measure around nothing
     }
     for state in states:  # whole scans, side by side: what the publisher thread and the client cost the scan
         out[f"live_scan_wall_us_{state}"] = statistics.median(wall[state]) * 1e6

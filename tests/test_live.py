@@ -11,9 +11,11 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
+import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +55,7 @@ class LiveRun:
     proc: subprocess.Popen[str]
     log_dir: Path
     port: int = 0
+    metrics_port: int = 0
     stderr: list[str] = field(default_factory=list)
 
     def stop(self) -> str:
@@ -74,6 +77,7 @@ def live_run(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[LiveRun
         text = (ROOT / "config" / "emulator.toml").read_text().replace("port = 5020", f"port = {emulator.port}")
         text = text.replace("stats_interval_s = 60.0", "stats_interval_s = 1.0")
         text += f"\n[live]\nenabled = true\nport = 0\nwritable = {'true' if writable else 'false'}\n"
+        text += "\n[metrics]\nenabled = true\nport = 0\n"
         config = tmp_path / "phplc.toml"
         config.write_text(text)
         log_dir = tmp_path / "logs"
@@ -92,13 +96,16 @@ def live_run(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[LiveRun
             assert proc.stderr is not None
             for line in proc.stderr:
                 run.stderr.append(line)
-                if not found.is_set() and '"live_listening"' in line:
-                    run.port = int(json.loads(line)["port"])
+                if '"metrics_listening"' in line:
+                    run.metrics_port = int(json.loads(line)["port"])
                     found.set()
+                elif '"live_listening"' in line:
+                    run.port = int(json.loads(line)["port"])
 
         threading.Thread(target=drain, daemon=True).start()
         try:
             assert found.wait(60), "phplc did not report live_listening:\n" + "".join(run.stderr)
+            assert run.port > 0
             yield run
         finally:
             run.stop()
@@ -130,8 +137,25 @@ def mcap_messages(path: Path) -> tuple[dict[str, tuple[str, bytes]], list[tuple[
     return schemas, messages
 
 
+def _metrics(port: int) -> dict[str, float]:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as response:
+        text = response.read().decode()
+    return {
+        name: float(value)
+        for name, _, value in (line.partition(" ") for line in text.splitlines())
+        if name.startswith("phplc_live_")
+    }
+
+
 def test_live_scans_are_the_mcaps_scans_byte_for_byte(live_run: LiveRun) -> None:
+    assert _metrics(live_run.metrics_port) == {
+        "phplc_live_published_total": 0.0,
+        "phplc_live_dropped_total": 0.0,
+        "phplc_live_clients": 0.0,
+    }
     lines = client(live_run.port, "--topic", SCAN_TOPIC, "--count", str(N_SCANS))
+    metrics = _metrics(live_run.metrics_port)
+    assert metrics["phplc_live_published_total"] >= N_SCANS and metrics["phplc_live_dropped_total"] == 0
     stderr = live_run.stop()
     assert live_run.proc.returncode == 0, stderr
     opened = next(line for line in lines if line["event"] == "open")
@@ -300,3 +324,22 @@ def test_replay_play_live_serves_a_recorded_run_as_it_was_recorded(tmp_path: Pat
     assert set(advertised) == set(schemas)
     for topic, (name, data) in schemas.items():
         assert advertised[topic]["schemaName"] == name and json.loads(advertised[topic]["schema"]) == json.loads(data)
+
+
+def test_a_live_port_in_use_stops_the_start_with_exit_2(tmp_path: Path) -> None:
+    with socket.socket() as taken, EmulatorProcess("--lockstep") as emulator:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        text = (ROOT / "config" / "emulator.toml").read_text().replace("port = 5020", f"port = {emulator.port}")
+        config = tmp_path / "phplc.toml"
+        config.write_text(text + f"\n[live]\nenabled = true\nport = {port}\n")
+        out = subprocess.run(
+            [sys.executable, "-m", "phplc.cli", "run", "--config", str(config), "--log-dir", str(tmp_path / "logs")],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert out.returncode == 2, out.stderr
+    assert f"live view on 127.0.0.1:{port}" in out.stderr and '"safe_outputs_written": true' in out.stderr

@@ -62,17 +62,24 @@ function sendNextSet() {
   );
 }
 
+let closing = false;
+function finish() {
+  // A closing handshake, so the server sees a clean close (1 s at most), then exit.
+  closing = true;
+  client.close();
+  setTimeout(() => process.exit(0), 1000).unref();
+}
+process.on("SIGTERM", finish);
+
 function maybeDone() {
-  if (received >= count && nextSet >= sets.length && waitingFor === null) {
-    client.close();
-    process.exit(0);
-  }
+  if (!closing && received >= count && nextSet >= sets.length && waitingFor === null) finish();
 }
 
 client.on("open", () => print({ event: "open", protocol: ws.protocol }));
 client.on("error", (err) => fail(err?.message ?? err));
 client.on("close", (ev) => {
-  if (received < count || waitingFor !== null) fail(`closed early (code ${ev?.code})`);
+  if (closing) process.exit(0);
+  fail(`closed early (code ${ev?.code})`);
 });
 client.on("serverInfo", (info) => print({ event: "serverInfo", name: info.name, capabilities: info.capabilities }));
 client.on("status", (msg) => print({ event: "status", level: msg.level, message: msg.message }));
