@@ -25,6 +25,7 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
+from phplc.config import ConfigError, load_config, parse_config
 from phplc.log.recorder import Channel
 from phplc.log.topics import EVENT_TOPIC, LOG_TOPIC, SCAN_TOPIC, STATS_TOPIC
 from phplc.ops.live import LiveServer, LiveTee, _Listener
@@ -343,3 +344,13 @@ def test_a_live_port_in_use_stops_the_start_with_exit_2(tmp_path: Path) -> None:
         )
     assert out.returncode == 2, out.stderr
     assert f"live view on 127.0.0.1:{port}" in out.stderr and '"safe_outputs_written": true' in out.stderr
+
+
+def test_live_is_off_by_default_and_loopback_8765_when_on(tmp_path: Path) -> None:
+    cfg = load_config(ROOT / "config" / "emulator.toml")
+    assert (cfg.live.enabled, cfg.live.host, cfg.live.port, cfg.live.writable) == (False, "127.0.0.1", 8765, False)
+    data = cfg.model_dump(mode="json")
+    data["live"] = {"enabled": True, "port": 70000}
+    with pytest.raises(ConfigError) as err:
+        parse_config(data, "test")
+    assert any(p.startswith("live.port:") for p in err.value.problems), err.value.problems
