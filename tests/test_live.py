@@ -72,13 +72,15 @@ class LiveRun:
 
 @pytest.fixture
 def live_run(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[LiveRun]:
-    """`phplc run` (lockstep, no duration: stopped by SIGTERM) with ``[live]`` on port 0; ``writable`` by marker."""
-    writable = bool(getattr(request, "param", False))
+    """`phplc run` (lockstep, no duration: stopped by SIGTERM) with ``[live]`` and ``[metrics]`` on port 0;
+    parametrized (indirect) with ``writable`` and ``toml`` (more config)."""
+    options = getattr(request, "param", {})
+    writable = bool(options.get("writable", False))
     with EmulatorProcess("--lockstep") as emulator:
         text = (ROOT / "config" / "emulator.toml").read_text().replace("port = 5020", f"port = {emulator.port}")
         text = text.replace("stats_interval_s = 60.0", "stats_interval_s = 1.0")
         text += f"\n[live]\nenabled = true\nport = 0\nwritable = {'true' if writable else 'false'}\n"
-        text += "\n[metrics]\nenabled = true\nport = 0\n"
+        text += "\n[metrics]\nenabled = true\nport = 0\n" + options.get("toml", "")
         config = tmp_path / "phplc.toml"
         config.write_text(text)
         log_dir = tmp_path / "logs"
@@ -207,15 +209,19 @@ def test_parameter_writes_are_refused_when_not_writable(live_run: LiveRun) -> No
     assert stderr.count('"live_write_refused"') == 2
 
 
-@pytest.mark.parametrize("live_run", [True], indirect=True, ids=["writable"])
+@pytest.mark.parametrize("live_run", [{"writable": True}], indirect=True, ids=["writable"])
 def test_parameter_writes_are_validated_when_writable(live_run: LiveRun) -> None:
     sets = ('{"setpoint": 7.5}', '{"setpoint": 20}', '{"mode": "reset"}', '{"mode": "manual"}', '{"bogus": 1}')
-    lines = client(live_run.port, "--count", "3", *(a for s in sets for a in ("--set", s)))
+    lines = client(
+        live_run.port, "--count", "3", *(a for s in sets for a in ("--set", s)), "--await-param", '["mode", "manual"]'
+    )
     stderr = live_run.stop()
     assert live_run.proc.returncode == 0, stderr
     assert _response(lines, 0)["setpoint"] == 7.5  # accepted
     assert _response(lines, 1)["setpoint"] != 20  # out of range (2–12): refused
     assert _response(lines, 2)["mode"] == "auto"  # a failsafe reset outside FAILSAFE: refused
+    pushed = [line for line in lines if line["event"] == "parameterValues" and line["id"] is None]
+    assert ("mode", "manual") in [(p["name"], p["value"]) for p in pushed[-1]["parameters"]]  # to subscribers
     statuses = [line["message"] for line in lines if line["event"] == "status"]
     assert len(statuses) == 3
     assert "outside 2.0–12.0" in statuses[0] and "failsafe reset" in statuses[1] and "bogus" in statuses[2]
@@ -228,6 +234,20 @@ def test_parameter_writes_are_validated_when_writable(live_run: LiveRun) -> None
     scans = [json.loads(data) for topic, _, data in messages if topic == SCAN_TOPIC]
     assert scans[-1]["sp_target"] == 7.5 and scans[-1]["mode"] == "manual"  # both reached the scan
     assert stderr.count('"live_write_refused"') == 3
+
+
+SCHEDULED = "\n[[setpoint.schedule]]\nat_s = 300.0\nph = 8.0\n"
+
+
+@pytest.mark.parametrize("live_run", [{"toml": SCHEDULED}], indirect=True, ids=["scheduled"])
+def test_parameter_changes_made_by_the_scan_are_pushed_to_subscribers(live_run: LiveRun) -> None:
+    """A setpoint change no client asked for (the schedule's step at 300 s plant time) reaches a client subscribed
+    to the setpoint parameter."""
+    lines = client(live_run.port, "--count", "1", "--await-param", '["setpoint", 8]')
+    live_run.stop()
+    pushed = [line for line in lines if line["event"] == "parameterValues" and line["id"] is None]
+    assert ("setpoint", 8) in [(p["name"], p["value"]) for p in pushed[-1]["parameters"]]
+    assert _events(live_run.mcap(), "operator_write") == []  # the scan's own change, no write from anyone
 
 
 def test_a_missing_sdk_is_named_with_its_install_command(tmp_path: Path) -> None:

@@ -52,6 +52,7 @@ __all__ = ["INSTALL_HINT", "LiveParameters", "LiveServer", "LiveTee", "require_s
 INSTALL_HINT: Final = "the live view needs foxglove-sdk, which is not installed: pip install phplc[live]"
 _POLL_S: Final = 0.01  # the publisher's idle poll: the live view's added latency, at most
 _STOP_DRAIN_S: Final = 2.0
+_PARAMS_EVERY_S: Final = 0.25  # how often subscribed parameters are checked for a change
 #: Mode parameter values a client may set, and the operator interface's request codes they stand for.
 _MODE_REQUESTS: Final = {"auto": REQUEST_AUTO, "manual": REQUEST_MANUAL, "reset": REQUEST_RESET}
 _FLOAT_PARAMS: Final = ("setpoint", "acid_valve_manual", "base_valve_manual")
@@ -106,6 +107,8 @@ class LiveServer:
         self._server: WebSocketServer | None = None
         self._fox: list[foxglove.Channel] = []
         self._context: foxglove.Context | None = None
+        self.param_subscribers = 0  # parameter names some client subscribed to (Foxglove's Parameters panel)
+        self._pushed: dict[str, Any] = {}
 
     # -- the hot path ----------------------------------------------------------------------------------------------
     def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any] | bytes) -> bool:
@@ -169,10 +172,13 @@ class LiveServer:
                 host=self.host,
                 port=self.port,
                 capabilities=capabilities,
-                server_listener=cast("ServerListener", _Listener(self)),  # the protocol's other hooks: unused
+                server_listener=cast("ServerListener", _Listener(self)),
                 context=context,
             )
         except RuntimeError as exc:  # the SDK's FoxgloveError, e.g. "Failed to bind port"
+            for channel in self._fox:
+                channel.close()
+            self._fox, self._context = [], None
             raise OSError(f"live view on {self.host}:{self.port}: {exc}") from exc
         self.port = self._server.port
         self._thread = threading.Thread(target=self._run, name="phplc-live", daemon=True)
@@ -209,7 +215,11 @@ class LiveServer:
         queue, channels, server = self._queue, self._fox, self._server
         assert server is not None
         deadline: float | None = None
+        next_params = 0.0
         while True:
+            if self.param_subscribers and time.monotonic() >= next_params:
+                next_params = time.monotonic() + _PARAMS_EVERY_S
+                self._push_parameters(server)
             last = None
             while queue:
                 index, log_time, message = queue.popleft()
@@ -235,6 +245,16 @@ class LiveServer:
                 continue
             self._stop.wait(_POLL_S)
 
+    def _push_parameters(self, server: WebSocketServer) -> None:
+        """Parameter values to subscribed clients when they changed (the mode, the setpoint target, the outputs)."""
+        params = self.parameters
+        if params is None:
+            return
+        values = params.values()
+        if values and values != self._pushed:
+            self._pushed = values
+            server.publish_parameter_values(params.get([]))
+
     # -- the listener's part -------------------------------------------------------------------------------------
     def _subscribe(self, client: int, topic: str, delta: int) -> None:
         with self._sub_lock:
@@ -254,6 +274,27 @@ class _Listener:
 
     def on_unsubscribe(self, client: Client, channel: ChannelView) -> None:
         self.server._subscribe(client.id, channel.topic, -1)
+
+    def on_parameters_subscribe(self, param_names: list[str]) -> None:
+        self.server.param_subscribers += len(param_names)
+
+    def on_parameters_unsubscribe(self, param_names: list[str]) -> None:
+        self.server.param_subscribers = max(0, self.server.param_subscribers - len(param_names))
+
+    def on_client_advertise(self, client: Client, channel: object) -> None:
+        return None  # no ClientPublish capability: never called, present for the protocol
+
+    def on_client_unadvertise(self, client: Client, client_channel_id: int) -> None:
+        return None
+
+    def on_message_data(self, client: Client, client_channel_id: int, data: bytes) -> None:
+        return None
+
+    def on_connection_graph_subscribe(self) -> None:
+        return None
+
+    def on_connection_graph_unsubscribe(self) -> None:
+        return None
 
     def on_get_parameters(
         self, client: Client, param_names: list[str], request_id: str | None = None

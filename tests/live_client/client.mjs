@@ -1,11 +1,12 @@
 // A Foxglove WebSocket client for tests/test_live.py: @foxglove/ws-protocol's FoxgloveClient over the `ws` package.
 //
-// node client.mjs URL --topic /scan --count N [--set JSON]... [--timeout S] [--quiet]
+// node client.mjs URL --topic /scan --count N [--set JSON]... [--await-param '["NAME", VALUE]'] [--timeout S] [--quiet]
 //
 // Subscribes to --topic, prints every message on it as a JSON line {"event": "message", "topic", "log_time",
 // "data"} (data: the payload as text, byte for byte) until --count have arrived; each --set (a JSON object of
 // parameter values) is sent as one setParameters request after the first message, one at a time, and the server's
-// answer printed as {"event": "parameterValues", ...}. Also prints "open" (with the negotiated subprotocol),
+// answer printed as {"event": "parameterValues", ...}; --await-param subscribes to that parameter's updates and
+// also waits for one the server pushes with that value. Also prints "open" (with the negotiated subprotocol),
 // "serverInfo", "advertise" (every channel, with its schema) and "status" lines. --quiet: no message lines (the
 // bench's client, bench/bench_live.py). Exit 0 when done, 1 on error or timeout.
 import wsProtocol from "@foxglove/ws-protocol"; // CommonJS: no named exports under ESM
@@ -20,6 +21,7 @@ let topic = "/scan";
 let count = 10;
 let timeoutS = 30;
 let quiet = false;
+let awaitParam = null; // [name, value]: also wait for a pushed parameter update with this value
 const sets = [];
 while (args.length) {
   const flag = args.shift();
@@ -32,6 +34,7 @@ while (args.length) {
   else if (flag === "--count") count = Number(value);
   else if (flag === "--timeout") timeoutS = Number(value);
   else if (flag === "--set") sets.push(JSON.parse(value));
+  else if (flag === "--await-param") awaitParam = JSON.parse(value);
   else throw new Error(`unknown option ${flag}`);
 }
 
@@ -72,7 +75,7 @@ function finish() {
 process.on("SIGTERM", finish);
 
 function maybeDone() {
-  if (!closing && received >= count && nextSet >= sets.length && waitingFor === null) finish();
+  if (!closing && received >= count && nextSet >= sets.length && waitingFor === null && awaitParam === null) finish();
 }
 
 client.on("open", () => print({ event: "open", protocol: ws.protocol }));
@@ -81,7 +84,10 @@ client.on("close", (ev) => {
   if (closing) process.exit(0);
   fail(`closed early (code ${ev?.code})`);
 });
-client.on("serverInfo", (info) => print({ event: "serverInfo", name: info.name, capabilities: info.capabilities }));
+client.on("serverInfo", (info) => {
+  print({ event: "serverInfo", name: info.name, capabilities: info.capabilities });
+  if (awaitParam !== null) client.subscribeParameterUpdates([awaitParam[0]]);
+});
 client.on("status", (msg) => print({ event: "status", level: msg.level, message: msg.message }));
 client.on("advertise", (channels) => {
   for (const channel of channels) {
@@ -100,6 +106,8 @@ client.on("message", ({ subscriptionId, timestamp, data }) => {
 });
 client.on("parameterValues", (msg) => {
   print({ event: "parameterValues", id: msg.id ?? null, parameters: msg.parameters });
+  const pushed = msg.id === undefined && awaitParam !== null;
+  if (pushed && msg.parameters.some((p) => p.name === awaitParam[0] && p.value === awaitParam[1])) awaitParam = null;
   if (msg.id !== undefined && msg.id === waitingFor) {
     waitingFor = null;
     sendNextSet();
