@@ -8,7 +8,8 @@ median over every scan of the state's blocks: targets ≤ 10 µs with no client,
 ``live_stopwatch_us_off`` is the same measure with a bare pass-through in the tee's place (the stopwatches' own
 share of it). ``live_scan_wall_us_*`` and ``live_scan_cpu_us_*`` are whole scans (median wall and scan-thread CPU
 time) side by side: they also carry what the publisher thread, the SDK's threads and the client (on this box
-too) take from the scan through the GIL and the cores, and on a shared 2-core box the other load's noise.
+too) take from the scan through the GIL and the cores, and on a shared 2-core box the other load's noise;
+``live_scan_wall_delta_us_*`` pairs each block with the off block of its round (median of the differences).
 """
 
 from __future__ import annotations
@@ -125,6 +126,7 @@ def run(quick: bool = False) -> dict[str, float]:
         cpu: dict[str, list[float]] = {s: [] for s in states}
         live_ns: dict[str, list[int]] = {s: [] for s in states}
         published = 0
+        block_medians: dict[str, list[float]] = {s: [] for s in states}
         for _ in range(3 if quick else 15):  # short interleaved blocks: the box's other load falls on all three
             for state in states:
                 client = None
@@ -134,12 +136,14 @@ def run(quick: bool = False) -> dict[str, float]:
                     client = _client(live.port)
                     _wait(lambda: "/scan" in live.subscribed)
                 before = live.published + live.dropped
+                first = len(wall[state])
                 for _ in range(n):
                     c0, t0 = time.thread_time(), time.perf_counter()
                     engine.scan_once()
                     wall[state].append(time.perf_counter() - t0)
                     cpu[state].append(time.thread_time() - c0)
                     live_ns[state].append(outer.take() - recorder.take())
+                block_medians[state].append(statistics.median(wall[state][first:]))
                 if client is not None:
                     _wait(lambda b=before: live.published + live.dropped - b >= n)  # all published (or dropped)
                     published += live.published - before
@@ -159,6 +163,9 @@ def run(quick: bool = False) -> dict[str, float]:
     for state in states:  # whole scans, side by side: what the publisher thread and the client cost the scan
         out[f"live_scan_wall_us_{state}"] = statistics.median(wall[state]) * 1e6
         out[f"live_scan_cpu_us_{state}"] = statistics.median(cpu[state]) * 1e6
+    for state in states[1:]:  # each block against the off block of its own round: slow drifts of the load cancel
+        deltas = [on - off for on, off in zip(block_medians[state], block_medians["off"], strict=True)]
+        out[f"live_scan_wall_delta_us_{state}"] = statistics.median(deltas) * 1e6
     out["live_published_one_client"] = float(published)
     out["live_dropped"] = float(live.dropped)
     return out

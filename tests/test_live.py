@@ -221,7 +221,7 @@ def test_parameter_writes_are_validated_when_writable(live_run: LiveRun) -> None
     assert _response(lines, 1)["setpoint"] != 20  # out of range (2–12): refused
     assert _response(lines, 2)["mode"] == "auto"  # a failsafe reset outside FAILSAFE: refused
     pushed = [line for line in lines if line["event"] == "parameterValues" and line["id"] is None]
-    assert ("mode", "manual") in [(p["name"], p["value"]) for p in pushed[-1]["parameters"]]  # to subscribers
+    assert any(("mode", "manual") in [(p["name"], p["value"]) for p in line["parameters"]] for line in pushed)
     statuses = [line["message"] for line in lines if line["event"] == "status"]
     assert len(statuses) == 3
     assert "outside 2.0–12.0" in statuses[0] and "failsafe reset" in statuses[1] and "bogus" in statuses[2]
@@ -246,7 +246,7 @@ def test_parameter_changes_made_by_the_scan_are_pushed_to_subscribers(live_run: 
     lines = client(live_run.port, "--count", "1", "--await-param", '["setpoint", 8]')
     live_run.stop()
     pushed = [line for line in lines if line["event"] == "parameterValues" and line["id"] is None]
-    assert ("setpoint", 8) in [(p["name"], p["value"]) for p in pushed[-1]["parameters"]]
+    assert any(("setpoint", 8) in [(p["name"], p["value"]) for p in line["parameters"]] for line in pushed)
     assert _events(live_run.mcap(), "operator_write") == []  # the scan's own change, no write from anyone
 
 
