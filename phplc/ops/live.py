@@ -15,7 +15,8 @@ inside the SDK). A full deque drops the message and counts it: ``/stats`` ``live
 Parameters (Foxglove's Parameters panel): ``setpoint``, ``mode``, ``acid_valve_manual`` and ``base_valve_manual``
 read what is in force; with ``[live] writable = true`` a change goes through the operator interface's validation
 (``phplc.ops.operator.check_write``, all of one request or nothing) and is posted to the scan with an
-``operator_write`` event (``source = "live"``). The protocol authenticates no one: writable needs a trusted network
+``operator_write`` event (``source = "live"``); values in force are pushed to subscribed clients when they change
+(checked every 0.25 s by the publisher). The protocol authenticates no one: writable needs a trusted network
 or an SSH tunnel (docs/foxglove.md, "Live view").
 """
 
