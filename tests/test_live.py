@@ -26,7 +26,7 @@ import pytest
 from mcap.reader import make_reader
 
 from phplc.config import ConfigError, load_config, parse_config
-from phplc.log.recorder import Channel
+from phplc.log.recorder import Channel, encode_json
 from phplc.log.topics import EVENT_TOPIC, LOG_TOPIC, SCAN_TOPIC, STATS_TOPIC
 from phplc.ops.live import LiveServer, LiveTee, _Listener
 from plant_emulator.tools.process import EmulatorProcess
@@ -73,7 +73,7 @@ class LiveRun:
 @pytest.fixture
 def live_run(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[LiveRun]:
     """`phplc run` (lockstep, no duration: stopped by SIGTERM) with ``[live]`` and ``[metrics]`` on port 0;
-    parametrized (indirect) with ``writable`` and ``toml`` (more config)."""
+    parametrized (indirect) with ``writable``, ``toml`` (more config) and ``record_off``."""
     options = getattr(request, "param", {})
     writable = bool(options.get("writable", False))
     with EmulatorProcess("--lockstep") as emulator:
@@ -81,6 +81,8 @@ def live_run(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[LiveRun
         text = text.replace("stats_interval_s = 60.0", "stats_interval_s = 1.0")
         text += f"\n[live]\nenabled = true\nport = 0\nwritable = {'true' if writable else 'false'}\n"
         text += "\n[metrics]\nenabled = true\nport = 0\n" + options.get("toml", "")
+        if options.get("record_off"):
+            text = text.replace("[record]\n", "[record]\nenabled = false\n")
         config = tmp_path / "phplc.toml"
         config.write_text(text)
         log_dir = tmp_path / "logs"
@@ -234,6 +236,19 @@ def test_parameter_writes_are_validated_when_writable(live_run: LiveRun) -> None
     scans = [json.loads(data) for topic, _, data in messages if topic == SCAN_TOPIC]
     assert scans[-1]["sp_target"] == 7.5 and scans[-1]["mode"] == "manual"  # both reached the scan
     assert stderr.count('"live_write_refused"') == 3
+
+
+@pytest.mark.parametrize("live_run", [{"record_off": True}], indirect=True, ids=["record_off"])
+def test_without_recording_the_publisher_encodes_and_the_scans_still_arrive(live_run: LiveRun) -> None:
+    lines = client(live_run.port, "--topic", SCAN_TOPIC, "--count", str(N_SCANS))
+    stderr = live_run.stop()
+    assert live_run.proc.returncode == 0, stderr
+    assert not list(live_run.log_dir.glob("*.mcap"))  # nothing recorded: the tee fed the live view directly
+    records = [json.loads(line["data"]) for line in lines if line["event"] == "message"]
+    assert [r["scan"] for r in records] == list(range(records[0]["scan"], records[0]["scan"] + N_SCANS))
+    for line, rec in zip((line for line in lines if line["event"] == "message"), records, strict=True):
+        assert encode_json(rec) == line["data"].encode()  # the recorder's encoding, from the publisher thread
+    assert {"x", "tags", "sp", "acid_valve", "base_valve", "mode", "alarms"} <= set(records[0])
 
 
 SCHEDULED = "\n[[setpoint.schedule]]\nat_s = 300.0\nph = 8.0\n"

@@ -37,7 +37,7 @@ import mimetypes
 import os
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -315,6 +315,9 @@ class Recorder:
         self._files: list[Path] = []
         self._file_seq = 0
         self._rotate_ns = math.ceil(settings.rotate_seconds * 1e9) if math.isfinite(settings.rotate_seconds) else 0
+        #: Called on the writer thread with (topic, log time, bytes) of every message handed to the file: the live
+        #: view publishes the file's own bytes (phplc.ops.live); it must not block, and its errors are ignored.
+        self.on_encoded: Callable[[str, int, bytes], object] | None = None
 
     # --- hot path
     def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any]) -> bool:
@@ -509,6 +512,9 @@ class Recorder:
         if current.first_log_time is None:
             current.first_log_time = log_time
         current.messages += 1
+        if self.on_encoded is not None:
+            with contextlib.suppress(Exception):  # the live view never breaks the recording
+                self.on_encoded(self._channels[index].topic, log_time, data)
         return True
 
     # --- files

@@ -2,13 +2,16 @@
 
 Foxglove's WebSocket protocol shows a running process in the same panels as a log, so the shipped layout works on
 a live connection unchanged: the channels are the recorder's (``phplc.log.schemas``, one schema owner) and every
-message is the object the recorder gets, serialised by the recorder's own ``encode_json``, so a live message's
-bytes are the MCAP message's bytes. The server is foxglove-sdk's (the extra ``phplc[live]``), imported only when
+message is the record the recorder gets, as the bytes it writes to the file. The server is foxglove-sdk's (the extra ``phplc[live]``), imported only when
 ``[live] enabled``.
 
-The scan never waits for a client. Its part is :meth:`LiveServer.write`: a set lookup and, when a client is
-subscribed to the topic, an append to a bounded deque; a publisher thread encodes and hands each message to the
-SDK, whose server sends it from its own threads (a slow client loses the oldest of its own backlog, 1024 messages,
+The scan never waits for a client. With recording on, its part is nothing beyond the recorder's append: the
+recorder's writer thread hands the bytes it has just encoded for the file to :meth:`LiveServer.write`
+(``Recorder.on_encoded``), so one encoding serves both and the live bytes are the file's. Without a recorder (or
+once it has failed) the scan calls :meth:`LiveServer.write` with the message object. Either way that is a set
+lookup and, when a client is subscribed to the topic, an append to a bounded deque; a publisher thread (encoding
+objects with the recorder's ``encode_json``) hands each message to the SDK, whose server sends it from its own
+threads (a slow client loses the oldest of its own backlog, 1024 messages,
 inside the SDK). A full deque drops the message and counts it: ``/stats`` ``live_dropped`` and the metric
 ``phplc_live_dropped``.
 
@@ -401,20 +404,29 @@ def _loggable(values: Mapping[str, Any]) -> dict[str, str]:
 class LiveTee:
     """The engine's recorder when the live view is on: every message to the recorder (if any) and to the live view.
 
-    The same message object goes to both, and ``/stats`` gets the live view's drop count (``live_dropped``) on its
-    way to both, so the file says what the live view lost too.
+    With a recorder, the live view gets each message from the recorder's writer thread, as the bytes it has just
+    encoded for the file (``Recorder.on_encoded``): one encoding for both, and the live bytes are the file's. Without
+    one, or once it has failed, the tee hands the live view the message object and the publisher encodes it with the
+    same ``encode_json``. ``/stats`` gets the live view's drop count (``live_dropped``) on its way to both.
     """
 
     def __init__(self, recorder: Recorder | None, live: LiveServer) -> None:
         self.recorder = recorder
         self.live = live
+        self._direct = recorder is None or not hasattr(recorder, "on_encoded")
+        if not self._direct:
+            recorder.on_encoded = live.write  # type: ignore[union-attr]
 
     def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any]) -> bool:
         if topic == STATS_TOPIC:
             message = {**message, "live_dropped": self.live.dropped}
-        self.live.write(topic, log_time_ns, message)
         recorder = self.recorder
-        return recorder.write(topic, log_time_ns, message) if recorder is not None else True
+        if recorder is None:
+            self.live.write(topic, log_time_ns, message)
+            return True
+        if self._direct or getattr(recorder, "failed", None) is not None:
+            self.live.write(topic, log_time_ns, message)
+        return recorder.write(topic, log_time_ns, message)
 
     def poll_failure(self) -> str | None:
         return self.recorder.poll_failure() if self.recorder is not None else None
