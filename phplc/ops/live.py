@@ -2,8 +2,8 @@
 
 Foxglove's WebSocket protocol shows a running process in the same panels as a log, so the shipped layout works on
 a live connection unchanged: the channels are the recorder's (``phplc.log.schemas``, one schema owner) and every
-message is the record the recorder gets, as the bytes it writes to the file. The server is foxglove-sdk's (the extra ``phplc[live]``), imported only when
-``[live] enabled``.
+message is the record the recorder gets, as the bytes it writes to the file. The server is foxglove-sdk's (the
+extra ``phplc[live]``), imported only when ``[live] enabled``.
 
 The scan never waits for a client. With recording on, its part is nothing beyond the recorder's append: the
 recorder's writer thread hands the bytes it has just encoded for the file to :meth:`LiveServer.write`
