@@ -150,6 +150,7 @@ def measure(work: Path, rounds: int, n: int, *, realtime: bool) -> Samples:
                 client = None
                 outer = timed_off if state == "off" else timed_tee
                 engine.recorder = outer
+                recorder.inner.on_encoded = None if state == "off" else live.write  # off: no live view at all
                 if state == "one_client":
                     client = _client(live.port)
                     _wait(lambda: "/scan" in live.subscribed)
