@@ -389,3 +389,26 @@ def test_live_is_off_by_default_and_loopback_8765_when_on(tmp_path: Path) -> Non
     with pytest.raises(ConfigError) as err:
         parse_config(data, "test")
     assert any(p.startswith("live.port:") for p in err.value.problems), err.value.problems
+
+
+def test_the_recorder_hands_the_live_view_the_files_bytes_and_survives_a_failing_hook(tmp_path: Path) -> None:
+    from phplc.log.recorder import Recorder, RecorderSettings
+
+    got: list[tuple[str, int, bytes]] = []
+    channels = [Channel(SCAN_TOPIC, "phplc.Scan", {"type": "object"}), Channel(EVENT_TOPIC, "e", {"type": "object"})]
+    rec = Recorder(RecorderSettings(tmp_path, flush_interval_s=0.05), channels, metadata={})
+
+    def hook(topic: str, log_time: int, data: bytes) -> None:
+        got.append((topic, log_time, data))
+        if topic == EVENT_TOPIC:
+            raise RuntimeError("a broken live view")
+
+    rec.on_encoded = hook
+    rec.start()
+    for k in range(5):
+        rec.write(SCAN_TOPIC, 10 + k, {"scan": k, "x": None, "v": 0.1 * k})
+        rec.write(EVENT_TOPIC, 10 + k, {"t": 0.1 * k, "kind": "alarm_raised"})
+    rec.close()
+    assert rec.failed is None and rec.dropped == 0
+    _, messages = mcap_messages(rec.files[0])
+    assert got == messages  # every message, in file order, as the file's bytes
