@@ -14,6 +14,7 @@ import bench_chemistry  # noqa: E402
 import bench_control  # noqa: E402
 import bench_emulator  # noqa: E402
 import bench_fuzzy  # noqa: E402
+import bench_live  # noqa: E402
 import bench_opcua  # noqa: E402
 import bench_plant  # noqa: E402
 import bench_record  # noqa: E402
@@ -32,6 +33,7 @@ def main() -> int:
         bench_emulator,
         bench_scan,
         bench_opcua,
+        bench_live,
     ):
         results.update(module.run(quick))
     out = HERE / ("results-quick.json" if quick else "results.json")

@@ -11,7 +11,7 @@
 #   PREFIX     install prefix, default /opt/phplc (the unit files expect /opt/phplc/venv/bin/phplc)
 #   PYTHON     interpreter for the virtualenv (>= 3.11, with the venv module), default python3
 #   PHPLC_EXTRAS  optional features to install too, comma-separated: "opcua" (the OPC UA server, asyncua and its
-#              dependencies from the hashed requirements.lock)
+#              dependencies), "live" (the live view, foxglove-sdk), each from the hashed requirements.lock
 #   PIP_ARGS   extra pip install arguments, e.g. "--no-index --find-links /media/wheels" on an offline site (the
 #              wheels must be the locked versions: their hashes are checked)
 #
@@ -28,6 +28,8 @@ PHPLC_EXTRAS=${PHPLC_EXTRAS:-}
 # The opcua extra's packages beyond the runtime lock: asyncua's dependency closure (tests/test_deploy.py checks
 # this list against the installed asyncua's requirements).
 OPCUA_PACKAGES="asyncua aiosqlite anyio cffi cryptography idna pycparser python-dateutil pytz sortedcontainers tzdata wait-for2"
+# The live extra's: foxglove-sdk alone (no required dependencies).
+LIVE_PACKAGES="foxglove-sdk"
 
 SRC=$(cd "$(dirname "$0")/.." && pwd)
 LOCK="$SRC/requirements-runtime.lock"
@@ -60,7 +62,7 @@ command -v "$PYTHON" >/dev/null 2>&1 ||
 
 EXTRAS=$(printf '%s' "$PHPLC_EXTRAS" | tr ',' ' ')
 for extra in $EXTRAS; do
-    [ "$extra" = opcua ] || need "PHPLC_EXTRAS: unknown extra '$extra' (known: opcua)"
+    [ "$extra" = opcua ] || [ "$extra" = live ] || need "PHPLC_EXTRAS: unknown extra '$extra' (known: opcua, live)"
 done
 
 say "virtualenv $VENV ($("$PYTHON" -c 'import sys; print(sys.executable, sys.version.split()[0])'))"
@@ -71,7 +73,7 @@ say "pip install --require-hashes -r $LOCK${PIP_ARGS:+ ($PIP_ARGS)}"
 # shellcheck disable=SC2086  # PIP_ARGS is a list of words
 "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --require-hashes $PIP_ARGS -r "$LOCK"
 for extra in $EXTRAS; do
-    pkgs=$OPCUA_PACKAGES # the one extra so far (checked above)
+    if [ "$extra" = opcua ]; then pkgs=$OPCUA_PACKAGES; else pkgs=$LIVE_PACKAGES; fi  # checked above
     extra_lock="$DESTDIR$PREFIX/requirements-$extra.lock"
     mkdir -p "$(dirname "$extra_lock")"
     # Each package's block of the hashed lock (its pin, its hashes, its "via" comments), nothing else.

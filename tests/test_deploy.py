@@ -400,8 +400,6 @@ def test_the_opcua_extras_package_list_is_asyncuas_closure_beyond_the_runtime_lo
 
     from packaging.requirements import Requirement
 
-    pytest.importorskip("asyncua")  # make test-newest leaves the extra out
-
     def norm(name: str) -> str:
         return re.sub(r"[-_.]+", "-", name).lower()
 
@@ -431,20 +429,21 @@ def test_the_opcua_extras_package_list_is_asyncuas_closure_beyond_the_runtime_lo
     assert closure - runtime <= locked
 
 
-def test_install_with_the_opcua_extra(tmp_path: Path) -> None:
-    """PHPLC_EXTRAS=opcua: asyncua and its closure at the locked versions, hash-checked, and the installed phplc
-    can build its OPC UA server's certificate (cryptography works in that venv)."""
-    pytest.importorskip("asyncua")
+def test_install_with_the_opcua_and_live_extras(tmp_path: Path) -> None:
+    """PHPLC_EXTRAS=opcua,live: asyncua and its closure and foxglove-sdk at the locked versions, hash-checked, and
+    the installed phplc can build its OPC UA server's certificate (cryptography works in that venv) and import the
+    live view's SDK."""
     root = tmp_path / "root"
     env = {**os.environ, "DESTDIR": str(root), "PREFIX": "/opt/phplc", "PYTHON": sys.executable, "PIP_ARGS": "",
-           "PHPLC_EXTRAS": "opcua"}  # fmt: skip
+           "PHPLC_EXTRAS": "opcua,live"}  # fmt: skip
     env.pop("PYTHONPATH", None)
     out = subprocess.run(["sh", str(DEPLOY / "install.sh")], env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "(extra opcua)" in out.stdout
+    assert "(extra opcua)" in out.stdout and "(extra live)" in out.stdout
     py = str(root / "opt" / "phplc" / "venv" / "bin" / "python")
     code = (
-        "import asyncua, cryptography, pathlib, sys; from phplc.ops.opcua_security import ensure_server_certificate;"
+        "import asyncua, cryptography, foxglove, pathlib, sys;"
+        "from phplc.ops.opcua_security import ensure_server_certificate;"
         "c, k = ensure_server_certificate(pathlib.Path(sys.argv[1]), 'urn:phplc:x', 'x'); print(asyncua.__file__)"
     )
     got = subprocess.run(

@@ -19,24 +19,21 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from asyncua import Client, ua  # the opcua extra is in the lock: missing it is a failure, not a skip
+from asyncua.crypto import cert_gen
+from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+from cryptography import x509
+from cryptography.hazmat.primitives.serialization import Encoding
+from cryptography.x509.oid import ExtendedKeyUsageOID
 
-asyncua = pytest.importorskip("asyncua")
+from phplc.log.reader import iter_messages
+from phplc.ops.opcua import OpcUaMissing, require_asyncua
+from phplc.ops.opcua_security import add_user, ensure_server_certificate, read_users
+from phplc.ops.service import Service
+from plant_emulator.plants.faults import SensorFault
 
-from asyncua import Client, ua  # noqa: E402
-from asyncua.crypto import cert_gen  # noqa: E402
-from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256  # noqa: E402
-from cryptography import x509  # noqa: E402
-from cryptography.hazmat.primitives.serialization import Encoding  # noqa: E402
-from cryptography.x509.oid import ExtendedKeyUsageOID  # noqa: E402
-
-from phplc.log.reader import iter_messages  # noqa: E402
-from phplc.ops.opcua import OpcUaMissing, require_asyncua  # noqa: E402
-from phplc.ops.opcua_security import add_user, ensure_server_certificate, read_users  # noqa: E402
-from phplc.ops.service import Service  # noqa: E402
-from plant_emulator.plants.faults import SensorFault  # noqa: E402
-
-from .conftest import ROOT, EmulatorFactory  # noqa: E402
-from .test_fault_tolerance import FaultRegisters, rig_config  # noqa: E402
+from .conftest import ROOT, EmulatorFactory
+from .test_fault_tolerance import FaultRegisters, rig_config
 
 CLIENT_URI = "urn:phplc:test-client"
 OPERATOR, VIEWER, PASSWORD = "op", "viewer", "correct horse battery"

@@ -154,7 +154,7 @@ EVENT_SCHEMA: Final[dict[str, Any]] = {
         "acid_valve_manual": _NUM,
         "base_valve_manual": _NUM,
         "mode_request": {"type": "string", "enum": ["auto", "manual", "reset"]},
-        "via": {"type": "string", "description": "operator_write: the interface, when not Modbus (opcua)"},
+        "via": {"type": "string", "description": "operator_write: the interface, when not Modbus (opcua, live)"},
         "user": {"type": "string", "description": "operator_write via OPC UA: the session's user"},
         "version": _STR,
         "config_sha256": _STR,
@@ -176,7 +176,12 @@ STATS_SCHEMA: Final[dict[str, Any]] = {
     "title": "phplc.ScanStats",
     "description": "Scan timing over the run so far (p99 over a sliding window), every scan.stats_interval_s",
     "type": "object",
-    "properties": {"t": {"type": "number"}, **_TIMING, "record_dropped": _INT},
+    "properties": {
+        "t": {"type": "number"},
+        **_TIMING,
+        "record_dropped": _INT,
+        "live_dropped": {"type": "integer", "minimum": 0, "description": "live view ([live] on): messages dropped"},
+    },
     "required": ["t", "scans", "overruns"],
 }
 

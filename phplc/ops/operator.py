@@ -252,6 +252,10 @@ def check_request(cfg: Config, new: Mapping[str, float], mode: Mode) -> None:
                 raise RequestRefused(f"{name} {v} outside 0–100 %")
 
 
+#: The mode request codes by name, as the event and the live view's ``mode`` parameter spell them.
+REQUEST_NAMES = {REQUEST_AUTO: "auto", REQUEST_MANUAL: "manual", REQUEST_RESET: "reset"}
+
+
 def post_request(engine: ScanEngine, new: Mapping[str, float], rec: Mapping[str, Any], **context: Any) -> None:
     """Post an accepted request to the scan's inbox and record it as an ``operator_write`` event (``context``:
     who sent it, e.g. ``via="opcua", user=NAME``)."""
@@ -261,7 +265,7 @@ def post_request(engine: ScanEngine, new: Mapping[str, float], rec: Mapping[str,
     engine.inbox.post(setpoint=new.get("setpoint"), mode=mode, **manual)
     fields: dict[str, Any] = {k: v for k, v in new.items() if k != "mode_request"}
     if request is not None:
-        fields["mode_request"] = {REQUEST_AUTO: "auto", REQUEST_MANUAL: "manual", REQUEST_RESET: "reset"}[int(request)]
+        fields["mode_request"] = REQUEST_NAMES[int(request)]
     engine.event(float(rec["t"]), "operator_write", mode=rec["mode"], **fields, **context)
 
 
