@@ -22,6 +22,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, StrictBool, ValidationError, field_validator, model_validator
 
+from .control.adapt import AdaptParams
 from .control.oscillation import OscillationParams
 from .control.outer import StrategyParams
 from .control.safety import SafetyParams
@@ -238,6 +239,11 @@ class RecordConfig(Model):
         "start without a log, alarmed. A failure during a run never stops control: it raises recording_failed",
     )
     flush_interval_s: float = Field(1.0, gt=0, le=60)
+    state_directory: str | None = Field(
+        None,
+        description="where the controller keeps what it learns across restarts (the curve adaptation's "
+        "<plant>.adapt.json); unset: the log directory",
+    )
     rotate_mb: float = Field(256.0, gt=0)
     rotate_hours: float = Field(1.0, gt=0)
 
@@ -402,7 +408,16 @@ class Config(Model):
             model=st.model.to_params(),
             buffer=st.buffer_estimation.to_params(),
             curve=st.characterizer.to_params(),
+            adapt=self._adapt_params(),
         )
+
+    def _adapt_params(self) -> AdaptParams | None:
+        """The adaptation's parameters (None: off); its window in the tank's residence time V/F."""
+        st = self.strategy
+        if not (st.characterizer.adapt.enabled and st.characterizer.points):
+            return None
+        residence_s = st.model.tank_volume * st.model.flow_time_unit_s / st.hybrid.total_flow
+        return st.characterizer.adapt.to_params(residence_s)
 
     def tag(self, name: str) -> Tag:
         for t in self.tags:

@@ -17,6 +17,7 @@ from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
+from .adapt_config import AdaptConfig
 from .control.backlash import ValveCompensationParams, ValvesParams
 from .control.buffer import BufferEstimationParams
 from .control.curve import TitrationCurve, titration_curve
@@ -536,6 +537,7 @@ class CharacterizerConfig(Model):
         description="the curve's (base_ml, pH) points as read from titration (filled on loading, so a recorded "
         "config carries its curve and re-runs without the file)",
     )
+    adapt: AdaptConfig = AdaptConfig()
 
     @model_validator(mode="before")
     @classmethod
@@ -557,6 +559,8 @@ class CharacterizerConfig(Model):
     @model_validator(mode="after")
     def _valid(self) -> CharacterizerConfig:
         if self.titration is None and self.points is None:
+            if self.adapt.enabled:
+                raise ValueError(".adapt.enabled: needs a titration curve to correct")
             return self
         problems = []
         if self.sample_ml is None:
@@ -609,6 +613,8 @@ class StrategyConfig(Model):
                 ".buffer_estimation.enabled: not with strategy.characterizer.titration (the lab curve already "
                 "holds the buffer the estimate would learn)"
             )
+        if self.characterizer.adapt.enabled and self.kind == "pid":
+            raise ValueError(".characterizer.adapt.enabled: the pid kind has no characterizer to adapt")
         return self
 
 

@@ -46,6 +46,7 @@ LAYERS: Layers = (
     (
         "phplc.config",
         "phplc.strategy_config",
+        "phplc.adapt_config",
         "phplc.errors",
         "phplc.version",
         "phplc.progress",

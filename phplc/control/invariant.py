@@ -217,6 +217,18 @@ class CurveObserver:
     def rebuffer(self, scale: float, flow: float, setpoint: float) -> None:
         """No buffer belief to change: the curve holds the buffer (check-config refuses the online estimate)."""
 
+    def recurve(self, curve: TitrationCurve, flow: float, setpoint: float) -> None:
+        """The curve is replaced by ``curve`` (the adaptation's): re-read s from the pH the model holds, so the
+        predicted reading does not jump, and move d by what keeps the law's share at ``flow`` and ``setpoint`` where
+        it was (as ``InvariantObserver.rebuffer``): bumpless, and the innovation takes it from there."""
+        if self.started:
+            p = self.p
+            x = curve.share_at(self.model_ph)
+            dx, dx_sp = x - self.x, curve.share_at(setpoint) - self.curve.share_at(setpoint)
+            self.d += dx * flow / p.flow_time_unit_s / p.tank_volume + (dx_sp - dx) / p.closed_loop_time_s
+            self.x = x
+        self.curve = curve
+
     def share_for(self, setpoint: float, total_flow: float, feeds: tuple[float, float, float]) -> float:
         """The base share of ``total_flow`` that moves s toward the curve's share at ``setpoint``."""
         p = self.p

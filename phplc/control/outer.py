@@ -18,6 +18,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
+from .adapt import AdaptParams
 from .backlash import ValvesParams
 from .buffer import BufferEstimationParams
 from .curve import TitrationCurve
@@ -74,6 +75,7 @@ class StrategyParams:
     model: ModelParams
     buffer: BufferEstimationParams
     curve: TitrationCurve | None = None  # the lab titration curve in place of the sulfate–carbonate formula
+    adapt: AdaptParams | None = None  # its online correction (phplc/control/adapt.py); None: off
 
 
 class ShareLoop:
@@ -171,6 +173,20 @@ class ShareLoop:
             )
 
         self.trim += path(old) - path(new)
+
+    def recurve(self, ph: float, setpoint: float, curve: TitrationCurve) -> None:
+        """The lab curve is replaced by ``curve`` (the adaptation's): move the trim by what that moves the
+        characterized path at this pH and setpoint, so this scan's share is the same (bumpless)."""
+        if self.curve is None:
+            return
+        ph, ibs = min(max(ph, 0.0), 14.0), self.cfg.initial_base_share
+
+        def path(c: TitrationCurve) -> float:
+            return self._path(c.share_at(setpoint) - ibs, c.share_at(ph) - ibs, 1.0)
+
+        self.trim += path(self.curve) - path(curve)
+        self.curve = curve
+        self._cache_key = (NAN, NAN, NAN, NAN)
 
     def step(
         self,
@@ -295,6 +311,15 @@ class OuterLoop(Protocol):
         old one); continue from this scan's share bumplessly."""
         ...
 
+    def recurve(self, x: OuterInputs, curve: TitrationCurve) -> None:
+        """The lab curve is replaced by ``curve`` (the adaptation learnt a point); continue bumplessly."""
+        ...
+
+    def curve_share(self, x: OuterInputs, measured: float) -> float:
+        """The ``measured`` base share on the lab curve's axis (what the curve must give at this pH): NaN for a
+        kind without a curve."""
+        ...
+
 
 class HybridOuter:
     """``hybrid``: the fuzzy block's output is the share loop's velocity trim (``ShareLoop``)."""
@@ -321,6 +346,14 @@ class HybridOuter:
 
     def rebuffer(self, x: OuterInputs, co2_per_naoh: float, carbonate: float) -> None:
         self.loop.rebase(x.ph, x.setpoint, x.excess_per_share, x.sulfate, x.carbonate, carbonate)
+
+    def recurve(self, x: OuterInputs, curve: TitrationCurve) -> None:
+        self.loop.recurve(x.ph, x.setpoint, curve)
+
+    def curve_share(self, x: OuterInputs, measured: float) -> float:
+        """The curve enters the share as an offset from initial_base_share added to the base (the feedforward's):
+        what the curve must give is the measured share less what the base moved."""
+        return measured - (x.base - self.loop.cfg.initial_base_share)
 
 
 class FuzzyOuter(HybridOuter):
@@ -355,6 +388,12 @@ class PidOuter:
 
     def rebuffer(self, x: OuterInputs, co2_per_naoh: float, carbonate: float) -> None:
         """No characterizer: nothing to re-base."""
+
+    def recurve(self, x: OuterInputs, curve: TitrationCurve) -> None:
+        """No characterizer: nothing to re-base."""
+
+    def curve_share(self, x: OuterInputs, measured: float) -> float:
+        return NAN
 
 
 class ModelOuter:
@@ -408,6 +447,14 @@ class ModelOuter:
         if self.co2_per_naoh > 0.0:
             self.observer.rebuffer(co2_per_naoh / self.co2_per_naoh, self.total_flow, x.setpoint)  # the law's flow
             self.co2_per_naoh = co2_per_naoh
+
+    def recurve(self, x: OuterInputs, curve: TitrationCurve) -> None:
+        if isinstance(self.observer, CurveObserver):
+            self.observer.recurve(curve, self.total_flow, x.setpoint)
+
+    def curve_share(self, x: OuterInputs, measured: float) -> float:
+        """The observer's state is the tank's base share itself."""
+        return measured
 
 
 #: ``strategy.kind`` → its outer loop: the one list of kinds (phplc/strategy_config.py checks its own against it).

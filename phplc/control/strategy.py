@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+from .adapt import AdaptOutput, CurveAdapter
 from .backlash import make_compensator
 from .buffer import BufferEstimator
 from .feedforward import Feedforward
@@ -66,6 +67,7 @@ class StrategyOutput:
     base_conc_est: float
     holding: bool  # an input the strategy needs was bad: outputs held
     co2_per_naoh: float  # the buffer belief in use while the estimator is on (NaN: off)
+    adapt: AdaptOutput | None = None  # the curve's adaptation (None: off)
 
 
 class Strategy:
@@ -75,7 +77,10 @@ class Strategy:
     def __init__(self, params: StrategyParams) -> None:
         self.kind = params.kind
         self.hybrid = h = params.hybrid
-        self.outer = OUTER_LOOPS[params.kind](params)
+        #: The lab curve's online correction (phplc/control/adapt.py), with a curve and adapt on; the loops start
+        #: on its curve (the lab's, or the one learnt before, given in the config).
+        self.adapt = CurveAdapter(params.adapt, params.curve) if params.adapt and params.curve else None
+        self.outer = OUTER_LOOPS[params.kind](params if self.adapt is None else replace(params, curve=self.adapt.curve))
         self._open_loop = self.outer.open_loop
         #: Whether safety counts bad flow readings against the scan: every kind that has flow loops.
         self.uses_flow_meters = not self._open_loop
@@ -226,10 +231,19 @@ class Strategy:
             )
             if self.buffer is not None:
                 ox = self._estimate_buffer(ox, x, base * base_conc, dt)
+            learnt = None
+            if self.adapt is not None:  # from the pH as it is, like the buffer estimate
+                # Both shares on the lab curve's axis (the feedforward's base moves the share off it)
+                measured = NAN if overridden or off else self.outer.curve_share(ox, self._measured_share(x))
+                learnt = self.adapt.step(ph, setpoint, measured, self.outer.curve_share(ox, self._share), dt)
             if gain != 1.0:  # after the buffer estimate, which must see the pH as it is
                 ox.ph = setpoint - gain * (setpoint - ph)
+            if learnt is not None:  # re-based on the pH the loop sees this scan: its share does not jump
+                self.outer.recurve(ox, learnt)
             out = self.outer.step(ox, dt)
             self._share, u, ph_out = out.share, out.fuzzy_output, out.ph_pid
+        elif self.adapt is not None:
+            self.adapt.step(NAN, setpoint, NAN, self._share, dt)  # a bad pH ends the settled window
         share = self._share
         acid_sp, base_sp = self._flow_setpoints(share, x.acid_flow)
 
@@ -261,4 +275,5 @@ class Strategy:
             c2,  # base_conc_est
             holding or inner.holding,
             self.co2_per_naoh if self.buffer is not None else NAN,
+            None if self.adapt is None else self.adapt.output,
         )

@@ -72,7 +72,7 @@ def output_fields(y: ProgramOutputs) -> dict[str, Any]:
     isfinite = _isfinite  # the finite-or-None conversions are written out: a call each costs more than the test
     fuzzy, ff, acid_sp, base_sp = st.fuzzy_output, st.feedforward_share, st.acid_flow_sp, st.base_flow_sp
     c1, c2, co2 = st.acid_conc_est, st.base_conc_est, st.co2_per_naoh
-    out = {
+    out: dict[str, Any] = {
         "sp": sp.value,
         "sp_target": sp.target,
         "fuzzy": fuzzy if isfinite(fuzzy) else None,
@@ -95,6 +95,15 @@ def output_fields(y: ProgramOutputs) -> dict[str, Any]:
     osc = y.oscillation
     if osc is not None:  # only with [oscillation] on: the shipped configs' records keep their shape
         out["osc"] = _osc(osc)
+    ad = st.adapt
+    if ad is not None:  # only with strategy.characterizer.adapt on, likewise
+        out["adapt"] = {
+            "points": ad.points,
+            "settled_s": ad.settled_s,
+            "learnt": ad.learnt,
+            "bins_ph": list(ad.bins_ph),
+            "shift": list(ad.shift),
+        }
     return out
 
 

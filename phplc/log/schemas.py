@@ -124,6 +124,20 @@ def scan_schema(roles: Iterable[str]) -> dict[str, Any]:
                     "gain": {"type": "number", "description": "the factor on the pH loop's error"},
                 },
             ),
+            "adapt": _obj(
+                "the lab curve's online correction (strategy.characterizer.adapt on only)",
+                {
+                    "points": {**_INT, "description": "settled points learnt (those loaded at start included)"},
+                    "settled_s": {"type": "number", "description": "how long the current window has been settled, s"},
+                    "learnt": {"type": "boolean", "description": "a point was learnt this scan"},
+                    "bins_ph": {"type": "array", "items": _NUM, "description": "the learnt bins' centre pH"},
+                    "shift": {
+                        "type": "array",
+                        "items": _NUM,
+                        "description": "the learnt curve's base share less the lab's at those pH",
+                    },
+                },
+            ),
             "write_ok": _BOOL,
             "band": _obj(
                 "pH alarm limits (safety.ph_low_alarm, ph_high_alarm), for plotting beside the pH",
@@ -164,6 +178,9 @@ EVENT_SCHEMA: Final[dict[str, Any]] = {
         "port": _INT,
         "unit_id": _INT,
         "safe_outputs_written": _BOOL,
+        "path": _STR,
+        "reason": _STR,
+        "points": _INT,
         **_TIMING,
     },
     "required": ["t", "kind"],

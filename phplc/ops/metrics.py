@@ -178,9 +178,10 @@ def _record_metrics(rec: Mapping[str, Any], cfg: Config) -> Iterable[Metric]:
         alarms.add_metric([name], 1.0 if name in active else 0.0)
     t = GaugeMetricFamily("phplc_scan_time_seconds", "Scan time of the last scan since start (plant time in lockstep)")
     t.add_metric([], float(rec["t"]))
+    out: tuple[Metric, ...] = (ph, sp, target, valves, flows, flow_sps, mode, alarms, t, *_adapt_metrics(rec))
     osc = rec.get("osc")
     if osc is None:  # the detector is off
-        return (ph, sp, target, valves, flows, flow_sps, mode, alarms, t)
+        return out
     on = GaugeMetricFamily(
         "phplc_oscillation", "1 while a limit cycle is declared (Hägglund's detector)", value=1.0 if osc["on"] else 0.0
     )
@@ -190,4 +191,19 @@ def _record_metrics(rec: Mapping[str, Any], cfg: Config) -> Iterable[Metric]:
     declared = GaugeMetricFamily(
         "phplc_oscillation_declarations", "Limit cycles declared since start", value=float(osc["declarations"])
     )
-    return (ph, sp, target, valves, flows, flow_sps, mode, alarms, t, on, gain, declared)
+    return (*out, on, gain, declared)
+
+
+def _adapt_metrics(rec: Mapping[str, Any]) -> tuple[Metric, ...]:
+    """The lab curve's online correction (strategy.characterizer.adapt on): points learnt, share shift per bin."""
+    ad = rec.get("adapt")
+    if ad is None:
+        return ()
+    points = GaugeMetricFamily("phplc_adapt_points", "Settled points the curve's adaptation has learnt")
+    points.add_metric([], float(ad["points"]))
+    shift = GaugeMetricFamily(
+        "phplc_adapt_shift", "The learnt curve's base share less the lab's, per learnt pH bin", labels=["ph"]
+    )
+    for ph, v in zip(ad["bins_ph"], ad["shift"], strict=True):
+        shift.add_metric([f"{ph:g}"], float(v))
+    return (points, shift)

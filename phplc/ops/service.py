@@ -22,6 +22,7 @@ from ..log.recovery import recover_directory
 from ..log.schemas import channels
 from ..log.topics import CONFIG_ATTACHMENT, METADATA_NAME
 from ..version import package_version
+from . import adaptstate
 from .logsetup import MirrorToRecorder
 from .metrics import MetricsExporter
 from .notify import Notifier, ScanNotifier
@@ -64,8 +65,15 @@ class Service:
         self.notifier = Notifier.from_env()  # no-op unless systemd (or a test) set $NOTIFY_SOCKET
         self.operator: OperatorInterface | None = None
         self.metrics: MetricsExporter | None = None
+        sd = cfg.record.state_directory
+        self.state_dir = Path(sd) if sd else self.log_dir
+        self.adapt_store: adaptstate.AdaptStore | None = None
 
     def start(self) -> ScanEngine:
+        loaded = None
+        if self.cfg.strategy.characterizer.adapt.enabled:  # the learnt curve, before anything records the config
+            loaded = adaptstate.load(self.cfg, self.state_dir)
+            self.cfg = loaded.cfg
         cfg = self.cfg
         connected = self.io.start(wait_s=self.connect_wait_s)
         clock: Clock
@@ -95,8 +103,25 @@ class Service:
             period_s=cfg.scan.period_s,
             connected=connected,
         )
+        if loaded is not None:
+            self._start_adapt_store(self.engine, loaded)
         self._start_interfaces(self.engine)
         return self.engine
+
+    def _start_adapt_store(self, engine: ScanEngine, loaded: adaptstate.Loaded) -> None:
+        """Say what the adaptation starts from, and persist what it learns (phplc/ops/adaptstate.py)."""
+        adapter = engine.controller.strategy.adapt
+        if adapter is None:  # pragma: no cover - adapt.enabled always has a curve (the config checks it)
+            return
+        if loaded.reason is None:
+            engine.event(0.0, "adapt_state_loaded", path=str(loaded.path), points=loaded.points)
+        else:
+            engine.event(0.0, "adapt_state_not_loaded", path=str(loaded.path), reason=loaded.reason)
+        fp = adaptstate.config_fingerprint(self.cfg)
+        self.adapt_store = adaptstate.AdaptStore(
+            adapter, loaded.path, fp, self.cfg.strategy.characterizer.adapt.save_interval_s
+        )
+        engine.listeners.append(self.adapt_store.on_scan)
 
     def _start_interfaces(self, engine: ScanEngine) -> None:
         """The operator interface and the metrics endpoint, each on its own thread (off by default).
@@ -172,6 +197,10 @@ class Service:
                 stats = engine.stats.summary()
                 t = engine.last_record["t"] if engine.last_record else 0.0
                 engine.event(t, "shutdown", safe_outputs_written=not failures, **stats)
+                if self.adapt_store is not None:
+                    self.adapt_store.close()
+                    if self.adapt_store.failure:
+                        engine.event(t, "adapt_state_not_written", error=self.adapt_store.failure)
         except Exception as exc:  # shutdown must finish whatever happened
             self.log.error("shutdown_error", error=str(exc))
         if self.mirror is not None:
