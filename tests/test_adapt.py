@@ -23,9 +23,13 @@ from phplc.control.strategy import Strategy
 from phplc.engine.controller import Controller
 from phplc.log.reader import iter_messages
 from phplc.ops import adaptstate
+from phplc.ops.service import Service
 from plant_emulator.plants.params import PlantParams
 from plant_emulator.plants.plant import Plant
 from plant_emulator.tools.process import EmulatorProcess
+
+from .conftest import EmulatorFactory
+from .test_metrics import scrape, value
 
 ROOT = Path(__file__).resolve().parent.parent
 EMULATOR_TOML = ROOT / "config" / "emulator.toml"
@@ -230,7 +234,7 @@ def test_config_validation() -> None:
     bad = merge_patch(data, {"strategy": {"characterizer": {"adapt": {"enabled": True}}}})
     with pytest.raises(ConfigError, match=r"strategy\.characterizer\.adapt\.enabled: needs a titration curve"):
         parse_config(bad, "t")
-    for key, value, msg in (
+    for key, setting, msg in (
         ("max_shift", 0.0, "max_shift"),
         ("bin_width_ph", -1.0, "bin_width_ph"),
         ("window_residence", 0.1, "window_residence"),
@@ -238,7 +242,7 @@ def test_config_validation() -> None:
         ("unknown_key", 1, "unknown_key"),
     ):
         with pytest.raises(ConfigError, match=rf"strategy\.characterizer\.adapt\.{msg}"):
-            curve_config(**{key: value})
+            curve_config(**{key: setting})
     pid = curve_config().model_dump(mode="json")
     pid["strategy"]["kind"] = "pid"
     with pytest.raises(ConfigError, match="pid kind has no characterizer"):
@@ -295,6 +299,17 @@ def test_the_state_file_is_written_atomically_and_reloaded(tmp_path: Path) -> No
     again = parse_config(json.loads(loaded.cfg.canonical_json()), "recorded")
     c = Strategy(again.strategy_params()).adapt
     assert c is not None and c.curve.shares == a.curve.shares
+
+
+def test_a_state_file_that_cannot_be_written_is_reported_and_control_goes_on(tmp_path: Path) -> None:
+    cfg = curve_config(tmp_path)
+    a = Strategy(cfg.strategy_params()).adapt
+    assert a is not None
+    (tmp_path / "file").write_text("")
+    store = adaptstate.AdaptStore(a, tmp_path / "file" / "pilot.adapt.json", "fp", 0.0)  # its directory is a file
+    settle(a, 7.0, weak_share(a.lab, 7.0), 1000.0)
+    store.on_scan({})
+    assert store.writes == 0 and store.failure is not None and "pilot.adapt.json" in store.failure
 
 
 @pytest.mark.parametrize(
@@ -398,3 +413,36 @@ def test_learnt_on_the_plant_kept_across_a_restart_bumplessly_and_replayed(tmp_p
             assert json.loads(out.stdout)["ok"] is True
     finally:
         emu.close()
+
+
+def test_the_learnt_curve_is_in_the_metrics_and_the_events(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    """A service started on a state file (lockstep, over Modbus TCP): the event says what was loaded, and the
+    metrics endpoint serves the points and each learnt bin's shift as the /scan record has them."""
+    emu = make_emulator(lockstep=True)
+    data = curve_config(tmp_path).model_dump(mode="json")
+    data["devices"][0]["port"] = emu.port
+    data["metrics"] = {"enabled": True, "port": 0}
+    cfg = parse_config(data, "t")
+    state_dir = tmp_path / "logs"
+    learnt = learnt_adapter(cfg)
+    n = learnt.output.points
+    assert n >= 2
+    adaptstate.write(adaptstate.state_path(state_dir, cfg.plant.name), learnt.state, adaptstate.config_fingerprint(cfg))
+    svc = Service(cfg)
+    svc.start()
+    try:
+        assert svc.metrics is not None and svc.cfg.strategy.characterizer.adapt.start is not None
+        svc.run(5.0)
+        rec = svc.engine.last_record if svc.engine is not None else None
+        assert rec is not None and rec["adapt"]["points"] == n and rec["adapt"]["bins_ph"] == [7.0]
+        samples = scrape(svc.metrics.port)
+        assert value(samples, "phplc_adapt_points") == n
+        assert (
+            value(samples, "phplc_adapt_shift", ph="7") == rec["adapt"]["shift"][0] == pytest.approx(0.0474, abs=1e-3)
+        )
+    finally:
+        result = svc.stop()
+    events = [m.data for m in iter_messages(result.files[-1], topics=["/events"])]
+    assert {"kind": "adapt_state_loaded", "points": n}.items() <= next(
+        e for e in events if e["kind"].startswith("adapt_state")
+    ).items()

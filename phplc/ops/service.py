@@ -197,12 +197,13 @@ class Service:
                 stats = engine.stats.summary()
                 t = engine.last_record["t"] if engine.last_record else 0.0
                 engine.event(t, "shutdown", safe_outputs_written=not failures, **stats)
-                if self.adapt_store is not None:
-                    self.adapt_store.close()
-                    if self.adapt_store.failure:
-                        engine.event(t, "adapt_state_not_written", error=self.adapt_store.failure)
         except Exception as exc:  # shutdown must finish whatever happened
             self.log.error("shutdown_error", error=str(exc))
+        if self.adapt_store is not None and engine is not None:  # what was learnt since the last write
+            self.adapt_store.close()
+            if self.adapt_store.failure:
+                t = engine.last_record["t"] if engine.last_record else 0.0
+                engine.event(t, "adapt_state_not_written", error=self.adapt_store.failure)
         if self.mirror is not None:
             self.mirror.recorder = None
             self.mirror.now_ns = time.time_ns
