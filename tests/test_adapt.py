@@ -256,6 +256,9 @@ def test_check_config_validates_the_keys(tmp_path: Path, capsys: pytest.CaptureF
     text += f'\n[strategy.characterizer]\ntitration = "{LAB_CSV}"\nsample_ml = 100.0\n'
     (tmp_path / "ok.toml").write_text(text + "[strategy.characterizer.adapt]\nenabled = true\nmax_shift = 0.04\n")
     assert main(["check-config", str(tmp_path / "ok.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "adaptation on: 0.5 pH bins, within 0.04 of the lab's share, settled 200 s" in out  # 2.5 L / 0.75 L/min
+    assert "logs/pilot.adapt.json" in out
     (tmp_path / "bad.toml").write_text(text + "[strategy.characterizer.adapt]\nenabled = true\nmax_shift = -1\n")
     with pytest.raises(SystemExit):
         main(["check-config", str(tmp_path / "bad.toml")])

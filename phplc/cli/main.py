@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -89,6 +90,14 @@ def summary(cfg: Config) -> str:
             f"{ch.sample_ml:g} ml, pH {curve.phs[0]:g}–{curve.phs[-1]:g}; steepest at share "
             f"{curve.equivalence_share:.4f} (strategy.hybrid.initial_base_share {ibs:.4f}, the share it is "
             "referenced to)"
+        )
+    ad = cfg.strategy.characterizer.adapt
+    if ad.enabled:
+        p = cfg.strategy_params().adapt
+        lines.append(
+            f"  adaptation on: {ad.bin_width_ph:g} pH bins, within {ad.max_shift:g} of the lab's share, settled "
+            f"{p.window_s if p else math.nan:.0f} s; state in {cfg.record.state_directory or cfg.record.directory}"
+            f"/{cfg.plant.name}.adapt.json"
         )
     lines.append(f"  feedforward {'on' if cfg.strategy.feedforward.enabled else 'off'}; logs -> {cfg.record.directory}")
     return "\n".join(lines)
