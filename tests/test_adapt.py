@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from phplc.adapt_config import AdaptConfig
 from phplc.config import Config, ConfigError, load_config, merge_patch, parse_config
@@ -55,6 +57,9 @@ def lab_curve() -> TitrationCurve:
     curve = curve_config().strategy_params().curve
     assert curve is not None
     return curve
+
+
+LAB = lab_curve()
 
 
 def params(**kw: Any) -> AdaptParams:
@@ -155,6 +160,20 @@ def test_the_bound_holds_and_the_curve_stays_monotone() -> None:
     back = [c.share_at(ph) for ph in grid]
     assert all(b > a_ for a_, b in pairwise(back))  # invertible: share rises with pH
     assert all(c.ph_at(s) == pytest.approx(ph, abs=1e-6) for s, ph in zip(back[::50], grid[::50], strict=True))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(2.0, 12.0), st.floats(0.01, 0.99)), min_size=1, max_size=8), st.floats(0.005, 0.2))
+def test_any_points_leave_a_bounded_monotone_curve(points: list[tuple[float, float]], bound: float) -> None:
+    lab = LAB
+    a = CurveAdapter(params(max_shift=bound, window_s=1.0), lab)
+    for ph, share in points:
+        a._learn(ph, share)
+    c = a.curve
+    assert all(abs(s - s_lab) <= bound + 1e-12 for s, s_lab in zip(c.shares, lab.shares, strict=True))
+    assert all(b > a_ for a_, b in pairwise(c.shares))
+    back = [c.share_at(1.5 + 0.05 * k) for k in range(220)]
+    assert all(b > a_ for a_, b in pairwise(back))
 
 
 def test_a_point_off_the_lab_curve_is_not_learnt() -> None:
