@@ -568,7 +568,7 @@ def test_phplc_run_serves_opcua_and_refuses_to_start_without_users(tmp_path: Pat
             [*cmd, "--duration", "5", "--log-dir", str(logs)], cwd=ROOT, capture_output=True, text=True, timeout=120
         )
         assert out.returncode == 2 and "phplc opcua-user add NAME --file" in out.stderr
-        state = logs / "opcua"  # the default state directory: <log directory>/opcua
+        state = logs / "opcua"  # the default: <record.state_directory>/opcua, the log directory unless set
         add_user(state / "users.json", VIEWER, "read-only", password=PASSWORD)
         (state / "trusted").mkdir(exist_ok=True)
         shutil.copy(pki["trusted"].cert, state / "trusted")

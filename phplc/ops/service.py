@@ -22,6 +22,7 @@ from ..log.recovery import recover_directory
 from ..log.schemas import channels
 from ..log.topics import CONFIG_ATTACHMENT, METADATA_NAME
 from ..version import package_version
+from . import adaptstate
 from .live import LiveServer, require_sdk, start_live
 from .logsetup import MirrorToRecorder
 from .metrics import MetricsExporter
@@ -70,8 +71,15 @@ class Service:
         self.metrics: MetricsExporter | None = None
         self.opcua: OpcUaServer | None = None
         self.live: LiveServer | None = None
+        sd = cfg.record.state_directory
+        self.state_dir = Path(sd) if sd else self.log_dir
+        self.adapt_store: adaptstate.AdaptStore | None = None
 
     def start(self) -> ScanEngine:
+        loaded = None
+        if self.cfg.strategy.characterizer.adapt.enabled:  # the learnt curve, before anything records the config
+            loaded = adaptstate.load(self.cfg, self.state_dir)
+            self.cfg = loaded.cfg
         cfg = self.cfg
         if cfg.live.enabled:
             require_sdk()  # before any I/O: a missing extra is a config problem, named with its install command
@@ -103,8 +111,25 @@ class Service:
             period_s=cfg.scan.period_s,
             connected=connected,
         )
+        if loaded is not None:
+            self._start_adapt_store(self.engine, loaded)
         self._start_interfaces(self.engine)
         return self.engine
+
+    def _start_adapt_store(self, engine: ScanEngine, loaded: adaptstate.Loaded) -> None:
+        """Say what the adaptation starts from, and persist what it learns (phplc/ops/adaptstate.py)."""
+        adapter = engine.controller.strategy.adapt
+        if adapter is None:  # pragma: no cover - adapt.enabled always has a curve (the config checks it)
+            return
+        if loaded.reason is None:
+            engine.event(0.0, "adapt_state_loaded", path=str(loaded.path), points=loaded.points)
+        else:
+            engine.event(0.0, "adapt_state_not_loaded", path=str(loaded.path), reason=loaded.reason)
+        fp = adaptstate.config_fingerprint(self.cfg)
+        self.adapt_store = adaptstate.AdaptStore(
+            adapter, loaded.path, fp, self.cfg.strategy.characterizer.adapt.save_interval_s
+        )
+        engine.listeners.append(self.adapt_store.on_scan)
 
     def _start_interfaces(self, engine: ScanEngine) -> None:
         """The operator interface, the live view and the metrics endpoint, each on its own thread (off by default).
@@ -130,7 +155,7 @@ class Service:
         if cfg.opcua.enabled:  # asyncua is an optional extra: imported only when enabled
             from .opcua import OpcUaServer
 
-            state = Path(cfg.opcua.state_dir) if cfg.opcua.state_dir else self.log_dir / "opcua"
+            state = Path(cfg.opcua.state_dir) if cfg.opcua.state_dir else self.state_dir / "opcua"
             self.opcua = OpcUaServer(cfg, engine, state_dir=state)
             engine.listeners.append(self.opcua.publish)
             port = self.opcua.start()
@@ -197,6 +222,11 @@ class Service:
                 engine.event(t, "shutdown", safe_outputs_written=not failures, **stats)
         except Exception as exc:  # shutdown must finish whatever happened
             self.log.error("shutdown_error", error=str(exc))
+        if self.adapt_store is not None and engine is not None:  # what was learnt since the last write
+            self.adapt_store.close()
+            if self.adapt_store.failure:
+                t = engine.last_record["t"] if engine.last_record else 0.0
+                engine.event(t, "adapt_state_not_written", error=self.adapt_store.failure)
         if self.mirror is not None:
             self.mirror.recorder = None
             self.mirror.now_ns = time.time_ns
