@@ -6,7 +6,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import socket
 import statistics
+import struct
 import sys
 import tempfile
 import time
@@ -51,6 +53,26 @@ def bare_fc23_steps(client: ModbusTcpClient, n: int, counter: int) -> float:
     return (time.perf_counter() - t0) / n
 
 
+def fc23_request(tid: int, step: int) -> bytes:
+    """The FC 23 ADU of that step: the valves and the step written at holding 0, the 14 mirrored inputs read at 100."""
+    return struct.pack(">HHHBBHHHHB5H", tid, 0, 21, 1, 23, 100, 14, 0, 5, 10, 0x41C8, 0, 0x4248, 0, step)
+
+
+def raw_fc23_steps(sock: socket.socket, n: int, counter: int) -> float:
+    """The same FC 23 step from a raw socket (one sendall, one recv of the 37-byte answer): what loopback TCP and
+    the emulator cost without pymodbus's client, the floor of any client (a reference, not a production path)."""
+    t0 = time.perf_counter()
+    for k in range(n):
+        sock.sendall(fc23_request(k % 65536, (counter + k + 1) % 65536))
+        got = b""
+        while len(got) < 37:
+            chunk = sock.recv(37 - len(got))
+            assert chunk, "connection closed"
+            got += chunk
+        assert got[7] == 23, f"exception response {got!r}"
+    return (time.perf_counter() - t0) / n
+
+
 def rss_mb() -> float:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
@@ -65,18 +87,22 @@ def lockstep(quick: bool, work: Path, *server: str, memory: bool = True) -> dict
         engine = svc.start()
         client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
         assert client.connect()
+        sock = socket.create_connection(("127.0.0.1", port), timeout=2)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         n = 300 if quick else 3000
-        bare, fc23, full = [], [], []
+        bare, fc23, raw, full = [], [], [], []
         for _ in range(3 if quick else 7):  # interleaved, side by side
             counter = engine.clock.counter  # type: ignore[attr-defined]
             bare.append(bare_steps(client, n, counter))
             fc23.append(bare_fc23_steps(client, n, counter + n))
-            engine.clock.counter = (counter + 2 * n) % 65536  # type: ignore[attr-defined]
+            raw.append(raw_fc23_steps(sock, n, counter + 2 * n))
+            engine.clock.counter = (counter + 3 * n) % 65536  # type: ignore[attr-defined]
             t0 = time.perf_counter()
             for _ in range(n):
                 engine.scan_once()
             full.append((time.perf_counter() - t0) / n)
         client.close()
+        sock.close()
         # memory: RSS after 10 % and at the end of a long run
         long_n = (5000 if quick else 100_000) if memory else 0
         rss_at = {}
@@ -86,9 +112,14 @@ def lockstep(quick: bool, work: Path, *server: str, memory: bool = True) -> dict
                 rss_at[k + 1] = rss_mb()
         result = svc.stop()
         a, b = statistics.median(bare), statistics.median(full)
+        f, r = statistics.median(fc23), statistics.median(raw)
         out = {
             "lockstep_bare_us_per_step": a * 1e6,  # read + write: the two transactions a scan used to take
-            "lockstep_bare_fc23_us_per_step": statistics.median(fc23) * 1e6,  # the one a scan takes now
+            "lockstep_bare_fc23_us_per_step": f * 1e6,  # the one a scan takes now, with pymodbus's client
+            # The floor of the ratio below with pymodbus's client: a scan is that FC 23 and more.
+            "lockstep_bare_fc23_ratio": f / a,
+            "lockstep_raw_fc23_us_per_step": r * 1e6,  # the same FC 23 from a raw socket (reference only)
+            "lockstep_raw_fc23_ratio": r / a,  # the floor with no client cost at all
             "lockstep_scan_us": b * 1e6,
             "lockstep_overhead_ratio": b / a,  # the scan ÷ the bare two-transaction step (target ≤ 0.6)
             "lockstep_scans_per_s": 1 / b,

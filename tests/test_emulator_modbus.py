@@ -111,6 +111,34 @@ def test_encodings_and_word_order(make_emulator: EmulatorFactory, word_order: st
         c.close()
 
 
+@pytest.mark.parametrize("word_order", ["big", "little"])
+def test_encode_image_is_each_specs_encoding(word_order: str) -> None:
+    """The image the emulator serves (one pymodbus conversion per encoding group) holds, at every tag's address,
+    exactly that tag's own ``encode``: floats, scaled integers saturating at both ends and NaN as the raw minimum,
+    in either word order; a tag without a value reads 0, as does every unmapped address."""
+    regmap = RegisterMap.build(
+        ModbusMapSettings(
+            word_order=word_order,  # type: ignore[arg-type]
+            encodings={
+                "ph": TagEncoding(type=DType.INT16, scale=0.001),
+                "acid_flow": TagEncoding(type=DType.UINT16, scale=1.0 / 27648),
+                "base_flow": TagEncoding(type=DType.INT32, scale=0.01, offset=-5.0),
+            },
+        )
+    )
+    specs = regmap.table(Table.INPUT)
+    cases = [math.nan, -1e12, 1e12, 0.0, -2.5, 7.123456789, 123456.7]
+    for k in range(len(cases)):
+        values = {s.name: cases[(k + j) % len(cases)] for j, s in enumerate(specs) if s.name != "status"}
+        image = regmap.encode_image(Table.INPUT, values)
+        expected = [0] * regmap.extent(Table.INPUT)
+        for spec in specs:
+            if spec.name in values:
+                expected[spec.address : spec.address + spec.count] = spec.encode(values[spec.name])
+        assert image == expected
+        assert image[regmap.by_name["status"].address] == 0  # no value given: 0, as unmapped addresses
+
+
 def trace(make_emulator: EmulatorFactory, seed: int, steps: int = 40) -> list[list[int]]:
     emu = make_emulator(lockstep=True, seed=seed)
     regmap = emu.server.device.regmap

@@ -157,10 +157,10 @@ def _general(obj: Any) -> Any:
 
 
 def _finite(obj: Any) -> Any:
-    """Copy of ``obj`` without missing values (left out of objects, null in arrays); only for the slow path.
+    """Copy of ``obj`` without missing values (left out of objects, null in arrays), for the encoder.
 
-    Dispatches on the exact type of the plain JSON types first: every /scan record takes this path (it always
-    holds some None), and this is the writer thread's largest cost after the encoder itself.
+    Dispatches on the exact type of the plain JSON types first: every message takes this path, and this is the
+    writer thread's largest cost after the encoder itself.
     """
     kind = type(obj)
     if kind is dict:
@@ -195,18 +195,13 @@ def encode_json(message: Mapping[str, Any]) -> bytes:
     """Serialise one message as the recorder does: compact JSON, ``repr`` floats, missing values left out.
 
     A member whose value is ``None`` or a non-finite float is omitted (Foxglove's JSON-schema parser takes one
-    type per field, so a field is either a number or absent); in an array such a value is ``null``. The C
-    encoder runs first with ``allow_nan=False``; only a message that holds NaN/inf or null pays for the
-    Python-level copy.
+    type per field, so a field is either a number or absent); in an array such a value is ``null``. The message
+    is copied without its missing values (``_finite``) and encoded once: trying the C encoder first, as this did,
+    only paid off for a message without missing values, and every /scan record holds some (it failed on them,
+    or found "null", and encoded twice: 133 µs a record against 58, measured on the 2-core machine, loaded). The
+    copy changes nothing in a clean message, so the bytes are the same either way.
     """
-    try:
-        text = _ENCODER.encode(message)
-    except ValueError:
-        text = _ENCODER.encode(_finite(message))
-    else:
-        if "null" in text:  # also on a string holding "null": the copy then changes nothing
-            text = _ENCODER.encode(_finite(message))
-    return text.encode("ascii")
+    return _ENCODER.encode(_finite(message)).encode("ascii")
 
 
 def _media_type(name: str) -> str:

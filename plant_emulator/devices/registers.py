@@ -100,19 +100,21 @@ class RegisterSpec:
     def writable(self) -> bool:
         return self.table is Table.HOLDING and self.mirror_of is None
 
-    def encode(self, value: float) -> list[int]:
-        """Engineering value → registers."""
+    def raw(self, value: float) -> float | int:
+        """Engineering value → what pymodbus's converter packs: the float itself, or the saturated raw integer."""
         if self.dtype is DType.FLOAT32:
-            return ModbusTcpClient.convert_to_registers(
-                float(value), _PYMODBUS_TYPE[self.dtype], word_order=self.word_order
-            )
+            return float(value)
         lo, hi = self.dtype.raw_range
         if math.isnan(value):
-            raw = lo
-        else:
-            scaled = (value - self.offset) / self.scale
-            raw = lo if scaled <= lo else hi if scaled >= hi else round(scaled)
-        return ModbusTcpClient.convert_to_registers(raw, _PYMODBUS_TYPE[self.dtype], word_order=self.word_order)
+            return lo
+        scaled = (value - self.offset) / self.scale
+        return lo if scaled <= lo else hi if scaled >= hi else round(scaled)
+
+    def encode(self, value: float) -> list[int]:
+        """Engineering value → registers."""
+        return ModbusTcpClient.convert_to_registers(
+            self.raw(value), _PYMODBUS_TYPE[self.dtype], word_order=self.word_order
+        )
 
     def decode(self, registers: Sequence[int]) -> float:
         """Registers → engineering value."""
@@ -151,6 +153,26 @@ class RegisterSpec:
             "mirror_of": self.mirror_of,
             "description": self.description,
         }
+
+
+@dataclass(frozen=True)
+class _EncodeGroup:
+    """Specs of one table sharing an encoding: one ``convert_to_registers`` call packs all their values."""
+
+    datatype: Any  # ModbusTcpClient.DATATYPE member
+    word_order: WordOrder
+    count: int  # registers per value
+    specs: tuple[RegisterSpec, ...]
+
+
+def _encode_plan(specs: Iterable[RegisterSpec]) -> tuple[_EncodeGroup, ...]:
+    groups: dict[tuple[DType, WordOrder], list[RegisterSpec]] = {}
+    for spec in specs:
+        groups.setdefault((spec.dtype, spec.word_order), []).append(spec)
+    return tuple(
+        _EncodeGroup(_PYMODBUS_TYPE[dtype], order, dtype.registers, tuple(members))
+        for (dtype, order), members in groups.items()
+    )
 
 
 def input_register(
@@ -326,6 +348,10 @@ class RegisterMap:
                 if (spec.table, a) in self._owner:
                     raise ValueError(f"{spec.name} overlaps {self._owner[(spec.table, a)].name} at {a}")
                 self._owner[(spec.table, a)] = spec
+        # Per table, computed once: the specs, the image length, and the encode plan (``encode_image``).
+        self._tables = {t: tuple(s for s in self.specs if s.table is t) for t in Table}
+        self._extent = {t: max((s.address + s.slot_count for s in ss), default=0) for t, ss in self._tables.items()}
+        self._plans = {t: _encode_plan(specs) for t, specs in self._tables.items()}
 
     @classmethod
     def build(
@@ -351,7 +377,7 @@ class RegisterMap:
         return self._owner.get((table, address))
 
     def table(self, table: Table) -> list[RegisterSpec]:
-        return [s for s in self.specs if s.table is table]
+        return list(self._tables[table])
 
     def mirror(self) -> tuple[int, int]:
         """(address, count) of the input registers' holding mirror: the input image, copied."""
@@ -359,14 +385,23 @@ class RegisterMap:
 
     def extent(self, table: Table) -> int:
         """Number of registers from address 0 up to the end of the table's last tag."""
-        return max(s.address + s.slot_count for s in self.table(table))
+        if not self._tables[table]:
+            raise ValueError(f"no {table.value} registers in the map")
+        return self._extent[table]
 
     def encode_image(self, table: Table, values: Mapping[str, float]) -> list[int]:
-        """A full register image of ``table`` from engineering values (unmapped addresses read 0)."""
-        image = [0] * self.extent(table)
-        for spec in self.table(table):
-            if spec.name in values:
-                image[spec.address : spec.address + spec.count] = spec.encode(values[spec.name])
+        """A full register image of ``table`` from engineering values (unmapped addresses read 0): each spec's
+        ``encode``, but one pymodbus conversion per encoding group (the emulator re-encodes its inputs every step)."""
+        image = [0] * self._extent[table]
+        for group in self._plans[table]:
+            specs = [s for s in group.specs if s.name in values]
+            if not specs:
+                continue
+            raws = [s.raw(values[s.name]) for s in specs]
+            regs = ModbusTcpClient.convert_to_registers(raws, group.datatype, word_order=group.word_order)
+            n = group.count
+            for k, spec in enumerate(specs):
+                image[spec.address : spec.address + n] = regs[k * n : (k + 1) * n]
         return image
 
     def as_json(self) -> list[dict[str, Any]]:

@@ -277,9 +277,12 @@ class EmulatorDevice:
         self._holding = image
         self._apply(new)
         if steps:
-            self.advance(self.step_dt_s, steps)
+            self.advance(self.step_dt_s, steps)  # refreshes the inputs once, after the steps
+        else:
+            self.refresh_inputs()
 
     def _apply(self, new: dict[str, float]) -> None:
+        """The write's effect on the plant; the caller refreshes the input image after it (and any steps)."""
         if self.hosted is not None:
             self._apply_hosted(self.hosted, new)
             return
@@ -317,7 +320,6 @@ class EmulatorDevice:
                     self._set_holding(f"{sensor}_fault_{suffix}", 0)
             for name in ("acid_valve_stuck", "base_valve_stuck", "acid_pump_trip", "base_pump_trip"):
                 self._set_holding(name, 0)
-        self.refresh_inputs()
 
     def _apply_hosted(self, hosted: HostedPlant, new: dict[str, float]) -> None:
         hosted.apply_holding(new)
@@ -326,7 +328,6 @@ class EmulatorDevice:
         if new.get("scenario_select"):
             hosted.start_scenario(self.scenarios[int(new["scenario_select"]) - 1])
             self.scenario_active = True
-        self.refresh_inputs()
 
 
 class EmulatorServer:
