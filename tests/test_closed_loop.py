@@ -120,15 +120,17 @@ def test_hybrid_holds_7_within_0p2_when_the_flow_meters_allow(make_emulator: Emu
     assert result.dropped == 0 and is_finished(result.files[0])
 
 
-@pytest.mark.parametrize(("carbonate_error", "feed_error"), [(-0.5, 0.02), (0.0, 0.0), (0.5, -0.02)])
+@pytest.mark.parametrize(("carbonate_error", "feed_error"), [(-0.5, 0.02), (0.5, -0.02)])
 def test_pilot_from_acid_tank_to_7_held_then_10_and_back_held(
     make_emulator: EmulatorFactory, tmp_path: Path, carbonate_error: float, feed_error: float
 ) -> None:
     """The buffered pilot plant (the default) and config/emulator.toml: from the acid tank (pH 3) into 7 ± 0.2 and
     held there; a step to 10, held within ±0.2; back to 7, held within ±0.2 — over Modbus TCP in lockstep, with the
-    controller told the feed's carbonate right and 50 % off either way, and the plant's feeds 2 % off the config's
-    (acid up and base down, or the reverse). The online buffer estimate, learnt between 7 and 10, ends near the
-    plant's figure whatever the belief."""
+    controller told the feed's carbonate 50 % off either way, and the plant's feeds 2 % off the config's (acid up
+    and base down, or the reverse). The online buffer estimate, learnt between 7 and 10, ends near the plant's
+    figure whatever the belief. (The right belief with the feeds as configured, a third case here before, is
+    ``make run``'s: the shipped config holding 7, stepping to 10 and back and learning the buffer, below; it
+    starts at the operating point, not from the acid tank, which both cases here do.)"""
     default = PlantParams.default()
     params = default.model_copy(
         update={

@@ -86,25 +86,21 @@ def test_compare_runs_every_strategy_on_one_seed(tmp_path: Path) -> None:
     )
 
 
-def test_disturbance_with_and_without_feedforward(tmp_path: Path) -> None:
-    doc = run("disturbance", tmp_path)
-    ff, no_ff = doc["metrics"]["ff"], doc["metrics"]["no_ff"]
-    assert [d["at_s"] for d in ff["disturbances"]] == [300.0]  # the short run has the first event only
-    for m in (ff, no_ff):
-        assert m["failsafe_scans"] == 0 and m["disturbances"][0]["max_abs_dev_ph"] > 0.2  # the step is felt
-    targets = {t["label"]: t for t in doc["targets"]}
-    assert all(t["met"] in (True, False, None) for t in targets.values())
-
-
 def test_disturbance_on_the_pilot_is_rejected_with_and_without_feedforward(tmp_path: Path) -> None:
-    """The control issue's load-rejection targets on the short run (the +20 % acid step at 300 s), on ``pilot`` with
-    its shipped config: back within ±0.2 in 180 s with the feedforward and without it (the trim's fast rate)."""
+    """The control issue's load-rejection targets on the short run (the +20 % acid step at 300 s, its first event
+    only), on ``pilot`` with its shipped config: felt, no failsafe, and back within ±0.2 in 180 s with the
+    feedforward and without it (the trim's fast rate); every target has its verdict. (The same scenario on
+    pilot-ideal with the paper's config asserted only a subset of this, so it is not run again; the plant and
+    config override is exercised by the step, square and compare tests.)"""
     doc = run("disturbance", tmp_path, plant=None)
     assert doc["plant"] == "pilot" and doc["config"] == "emulator.toml"
     for name in ("ff", "no_ff"):
-        (d,) = doc["metrics"][name]["disturbances"]
+        m = doc["metrics"][name]
+        (d,) = m["disturbances"]
+        assert m["failsafe_scans"] == 0, name
         assert d["at_s"] == 300.0 and d["max_abs_dev_ph"] > 0.2  # felt
         assert d["recovery_s"] is not None and d["recovery_s"] <= 180.0, name
+    assert doc["targets"] and all(t["met"] in (True, False, None) for t in doc["targets"])
 
 
 def test_step_metrics_on_a_known_signal() -> None:

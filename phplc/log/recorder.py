@@ -159,8 +159,9 @@ def _general(obj: Any) -> Any:
 def _finite(obj: Any) -> Any:
     """Copy of ``obj`` without missing values (left out of objects, null in arrays), for the encoder.
 
-    Dispatches on the exact type of the plain JSON types first: every message takes this path, and this is the
-    writer thread's largest cost after the encoder itself.
+    Dispatches on the exact type of the plain JSON types first, and tests a float as ``v - v == 0.0`` (false for
+    NaN and ±inf only): every message takes this path, and this is the writer thread's largest cost after the
+    encoder itself.
     """
     kind = type(obj)
     if kind is dict:
@@ -168,24 +169,45 @@ def _finite(obj: Any) -> Any:
         for key, value in obj.items():
             vk = type(value)
             if vk is float:
-                if value == value and value not in _INFINITIES:
+                if value - value == 0.0:
                     out[key] = value
             elif vk is int or vk is str or vk is bool:
                 out[key] = value
             elif value is None:
                 continue
-            elif vk is dict or vk is list:
+            elif vk is dict:
                 out[key] = _finite(value)
+            elif vk is list:
+                out[key] = _finite_list(value)
             elif (clean := _general(value)) is not None:
                 out[key] = clean
         return out
     if kind is list:
-        return obj if all(type(v) is int for v in obj) else [_finite(v) for v in obj]
+        return _finite_list(obj)
     if kind is float:
-        return obj if obj == obj and obj not in _INFINITIES else None
+        return obj if obj - obj == 0.0 else None
     if obj is None or kind is int or kind is str or kind is bool:
         return obj
     return _general(obj)
+
+
+def _finite_list(items: list[Any]) -> list[Any]:
+    """``_finite`` of a list: itself if it holds only ints (raw registers), else a copy, null for a missing value."""
+    for v in items:
+        if type(v) is not int:
+            break
+    else:
+        return items
+    out: list[Any] = []
+    for v in items:
+        vk = type(v)
+        if vk is float:
+            out.append(v if v - v == 0.0 else None)
+        elif vk is int or vk is str or vk is bool or v is None:
+            out.append(v)
+        else:
+            out.append(_finite(v))
+    return out
 
 
 _ENCODER: Final = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_default)
