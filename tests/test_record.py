@@ -180,6 +180,37 @@ def test_encode_json_leaves_missing_members_out_at_every_depth() -> None:
     assert json.loads(encode_json(message)) == {"b": {"d": 1.5, "e": {}}, "g": [None, None, 2], "h": "null"}
 
 
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**40), 2**40) | st.floats() | st.text(max_size=4),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=3), inner, max_size=4),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.text(max_size=3), _JSON, max_size=5))
+def test_encode_json_is_the_c_encoder_on_the_message_without_its_missing_values(message: dict[str, Any]) -> None:
+    """The message is copied without its missing values and encoded once: a clean message comes out exactly as the
+    C encoder writes it, and any message as the C encoder writes it with each missing member left out and each
+    missing array element null (checked here by an independent walk)."""
+
+    def clean(obj: Any) -> Any:
+        if isinstance(obj, dict):
+            return {k: clean(v) for k, v in obj.items() if v is not None and not _missing(v)}
+        if isinstance(obj, list):
+            return [None if _missing(v) else clean(v) for v in obj]
+        return obj
+
+    expected = json.dumps(clean(message), separators=(",", ":"), allow_nan=False).encode("ascii")
+    assert encode_json(message) == expected
+    if clean(message) == message and "NaN" not in json.dumps(message):
+        assert encode_json(message) == json.dumps(message, separators=(",", ":"), allow_nan=False).encode("ascii")
+
+
+def _missing(v: Any) -> bool:
+    return isinstance(v, float) and not math.isfinite(v)
+
+
 def test_numpy_values_and_bad_messages_are_handled(tmp_path: Path) -> None:
     with Recorder(RecorderSettings(tmp_path), SIMPLE, metadata={}) as rec:
         assert rec.write("/scan", 1, {"a": np.float64(0.1), "b": np.int64(3), "c": np.array([1.5, np.nan])})

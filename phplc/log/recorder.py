@@ -139,9 +139,6 @@ def _default(obj: object) -> Any:
     raise TypeError(f"object of type {type(obj).__name__} is not JSON serializable")
 
 
-_INFINITIES: Final = (math.inf, -math.inf)
-
-
 def _general(obj: Any) -> Any:
     """``_finite`` for anything but the plain types: float subclasses, other mappings and sequences, numpy."""
     if isinstance(obj, float):
