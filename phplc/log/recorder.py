@@ -139,9 +139,6 @@ def _default(obj: object) -> Any:
     raise TypeError(f"object of type {type(obj).__name__} is not JSON serializable")
 
 
-_INFINITIES: Final = (math.inf, -math.inf)
-
-
 def _general(obj: Any) -> Any:
     """``_finite`` for anything but the plain types: float subclasses, other mappings and sequences, numpy."""
     if isinstance(obj, float):
@@ -157,10 +154,11 @@ def _general(obj: Any) -> Any:
 
 
 def _finite(obj: Any) -> Any:
-    """Copy of ``obj`` without missing values (left out of objects, null in arrays); only for the slow path.
+    """Copy of ``obj`` without missing values (left out of objects, null in arrays), for the encoder.
 
-    Dispatches on the exact type of the plain JSON types first: every /scan record takes this path (it always
-    holds some None), and this is the writer thread's largest cost after the encoder itself.
+    Dispatches on the exact type of the plain JSON types first, and tests a float as ``v - v == 0.0`` (false for
+    NaN and ±inf only): every message takes this path, and this is the writer thread's largest cost after the
+    encoder itself.
     """
     kind = type(obj)
     if kind is dict:
@@ -168,24 +166,45 @@ def _finite(obj: Any) -> Any:
         for key, value in obj.items():
             vk = type(value)
             if vk is float:
-                if value == value and value not in _INFINITIES:
+                if value - value == 0.0:
                     out[key] = value
             elif vk is int or vk is str or vk is bool:
                 out[key] = value
             elif value is None:
                 continue
-            elif vk is dict or vk is list:
+            elif vk is dict:
                 out[key] = _finite(value)
+            elif vk is list:
+                out[key] = _finite_list(value)
             elif (clean := _general(value)) is not None:
                 out[key] = clean
         return out
     if kind is list:
-        return obj if all(type(v) is int for v in obj) else [_finite(v) for v in obj]
+        return _finite_list(obj)
     if kind is float:
-        return obj if obj == obj and obj not in _INFINITIES else None
+        return obj if obj - obj == 0.0 else None
     if obj is None or kind is int or kind is str or kind is bool:
         return obj
     return _general(obj)
+
+
+def _finite_list(items: list[Any]) -> list[Any]:
+    """``_finite`` of a list: itself if it holds only ints (raw registers), else a copy, null for a missing value."""
+    for v in items:
+        if type(v) is not int:
+            break
+    else:
+        return items
+    out: list[Any] = []
+    for v in items:
+        vk = type(v)
+        if vk is float:
+            out.append(v if v - v == 0.0 else None)
+        elif vk is int or vk is str or vk is bool or v is None:
+            out.append(v)
+        else:
+            out.append(_finite(v))
+    return out
 
 
 _ENCODER: Final = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_default)
@@ -195,18 +214,13 @@ def encode_json(message: Mapping[str, Any]) -> bytes:
     """Serialise one message as the recorder does: compact JSON, ``repr`` floats, missing values left out.
 
     A member whose value is ``None`` or a non-finite float is omitted (Foxglove's JSON-schema parser takes one
-    type per field, so a field is either a number or absent); in an array such a value is ``null``. The C
-    encoder runs first with ``allow_nan=False``; only a message that holds NaN/inf or null pays for the
-    Python-level copy.
+    type per field, so a field is either a number or absent); in an array such a value is ``null``. The message
+    is copied without its missing values (``_finite``) and encoded once: trying the C encoder first, as this did,
+    only paid off for a message without missing values, and every /scan record holds some (it failed on them,
+    or found "null", and encoded twice: 133 µs a record against 58, measured on the 2-core machine, loaded). The
+    copy changes nothing in a clean message, so the bytes are the same either way.
     """
-    try:
-        text = _ENCODER.encode(message)
-    except ValueError:
-        text = _ENCODER.encode(_finite(message))
-    else:
-        if "null" in text:  # also on a string holding "null": the copy then changes nothing
-            text = _ENCODER.encode(_finite(message))
-    return text.encode("ascii")
+    return _ENCODER.encode(_finite(message)).encode("ascii")
 
 
 def _media_type(name: str) -> str:
