@@ -4,6 +4,8 @@ Runs every scenario of ``config/experiments/`` (``--short`` by default) through 
 per experiment, what the controller and the plant computed: every /scan record of every run's MCAP without the
 wall-clock fields (latency, execution time, missed and overrun counts), and the scored metrics and targets of
 ``metrics.json`` without the runs' wall time. Prints JSON: one hash per experiment and one over all of them.
+``--records-only``: the /scan records alone, for a change that adds metrics or moves targets but must not move
+what the controller did.
 """
 
 from __future__ import annotations
@@ -38,13 +40,15 @@ def _canonical(obj: object) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=True).encode()
 
 
-def hash_run(out: Path) -> str:
+def hash_run(out: Path, records_only: bool = False) -> str:
     h = hashlib.sha256()
     for mcap in sorted(out.glob("*.mcap")):
         h.update(mcap.name.encode())
         for msg in iter_messages(mcap, "/scan"):
             rec = {k: v for k, v in msg.data.items() if k not in WALL_FIELDS}
             h.update(_canonical(rec))
+    if records_only:
+        return h.hexdigest()
     metrics = json.loads((out / "metrics.json").read_text())
     h.update(_canonical(_without({"metrics": metrics["metrics"], "targets": metrics["targets"]}, WALL_METRICS)))
     return h.hexdigest()
@@ -53,6 +57,7 @@ def hash_run(out: Path) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="full-length runs instead of --short")
+    ap.add_argument("--records-only", action="store_true", help="hash the /scan records alone, not the metrics")
     ap.add_argument("--only", nargs="*", help="experiment names (default: all of config/experiments/)")
     args = ap.parse_args()
     names = args.only or sorted(p.stem for p in (ROOT / "config" / "experiments").glob("*.toml"))
@@ -63,9 +68,10 @@ def main() -> int:
             out = Path(tmp) / name
             cmd = [str(phplc), "experiment", name, "--out", str(out), *([] if args.full else ["--short"])]
             subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=3600)
-            result[name] = hash_run(out)
+            result[name] = hash_run(out, args.records_only)
     total = hashlib.sha256("".join(result[n] for n in names).encode()).hexdigest()
-    print(json.dumps({"experiments": result, "all": total, "short": not args.full}, indent=2))
+    doc = {"experiments": result, "all": total, "short": not args.full, "records_only": args.records_only}
+    print(json.dumps(doc, indent=2))
     return 0
 
 
