@@ -17,8 +17,10 @@ from .common import report_config_error
 EXIT_STATUS = """exit status:
   0  success (run: stopped by SIGTERM/SIGINT or --duration over, the I/O answered; replay --verify: the log
      reproduces; experiment: it ran, whether or not each target was met — see metrics.json)
-  1  failure: replay --verify differs, autotune found no result, the scan did not stop within its grace time
-  2  usage: invalid arguments or config, an unreadable file, a port that cannot be bound, a lockstep emulator
+  1  failure: replay --verify differs, autotune or commission found no result (a relay test that did not
+     oscillate or aborted), the scan did not stop within its grace time
+  2  usage: invalid arguments or config, an unreadable file or lab curve (commission: one that does not
+     cover the setpoint limits, I/O that does not answer), a port that cannot be bound, a lockstep emulator
      that does not answer at start
   3  run --duration: no scan ever reached the I/O (every device read failed); the service form (no
      --duration) keeps retrying instead"""
@@ -27,6 +29,10 @@ EXIT_STATUS = """exit status:
 #: ``build_parser`` registers one in full only when it is the command given, so ``run``, ``check-config`` and
 #: ``replay`` never import the emulator: a box wired to a real PLC carries none (tests/test_imports.py).
 EMULATOR_COMMANDS = {"experiment": "run one of the experiments against the emulator (HIL, lockstep)"}
+
+
+#: ``phplc --help``'s line for ``commission`` (registered in full only when it is the command given).
+COMMISSION_HELP = "tune a config from a lab titration and relay tests of the flow loops (docs/commissioning.md)"
 
 
 def _load(path: str) -> tuple[Config, str]:
@@ -166,6 +172,13 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     from .autotune import add_parser as add_autotune_parser
 
     add_autotune_parser(sub)
+
+    if command == "commission":  # in full only when given: ``run`` and ``check-config`` never import the method
+        from .commission import add_parser as add_commission_parser
+
+        add_commission_parser(sub, COMMISSION_HELP)
+    else:
+        sub.add_parser("commission", help=COMMISSION_HELP, add_help=False)
     return parser
 
 

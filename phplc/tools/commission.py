@@ -1,0 +1,260 @@
+"""The commissioning method: from a lab titration curve, the flow loops' ultimate points and a base config, the
+tuned values of a complete config, each with the measurement and the rule it came from (docs/commissioning.md).
+
+Pure functions: ``phplc.tools.commission_session`` takes the measurements on the plant, ``phplc.cli.commission``
+writes the file. Nothing here is fitted to one plant: every value is a rule applied to what was measured.
+
+* The characterizer is the lab curve (``[strategy.characterizer]``), so the characterized path works on the
+  curve's base-share axis, where the tank's mass balance is linear whatever the chemistry (McMillan, *Advanced pH
+  Measurement and Control*): the keys the sulfate–carbonate formula needed (the feeds' sulfate and CO2, the online
+  CO2 estimate) no longer enter, and the estimate is switched off (a curve already holds the buffer).
+* ``initial_base_share``, the share the curve is referenced to: with the conductivity feedforward on, the
+  stoichiometric share the feedforward computes from the feed cells at commissioning, when the lab sample was
+  drawn, so at zero error the share is the curve's at the setpoint; without it, the curve's equivalence point.
+* The flow loops: Tyreus–Luyben PID from each loop's relay test (Ku, Pu): Ziegler–Nichols' quarter decay rings the
+  flows, and each ring carries the pH through the steep part of the curve.
+* ``proportional_gain``: on the share axis the characterized path is a proportional loop around the tank's mixing
+  lag τ = V/F (first order) and the flow loops. It is set so the loop's crossover K/τ sits at a fixed fraction
+  ``CROSSOVER_FRACTION`` of the slower flow loop's ultimate frequency 2π/Pu, the lag chain the share must pass.
+* ``trim_slope_ph``: the operating setpoint, where the trim keeps its full speed (a load change is removed at the
+  curve's slope there) and below which a flatter stretch of the curve slows it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from ..config import Config, parse_config
+from ..control.curve import TitrationCurve
+from ..control.feedforward import kohlrausch_concentration
+from ..control.pid import tyreus_luyben
+from ..strategy_config import CharacterizerConfig, read_titration_csv
+
+LoopName = Literal["acid", "base"]
+Path_ = tuple[str, ...]
+
+#: The characterized path's crossover K/τ as a fraction of the slower flow loop's ultimate frequency 2π/Pu. The
+#: share passes through the flow loops, whose closed-loop phase lag reaches 90° well below ω_u; at 0.2 ω_u the
+#: tank's integrating-like lag plus the flow loops' keep a phase margin of about 50°. (The pilot's hand-tuned
+#: proportional_gain 8 sits at 0.21: the rule does not move it.)
+CROSSOVER_FRACTION = 0.2
+#: Bounds of the derived proportional gain: below 1 the path is slower than the tank alone; above 30 the share
+#: follows the pH meter's noise through the steep part of any curve.
+GAIN_LIMITS = (1.0, 30.0)
+
+
+class CommissionError(ValueError):
+    """The inputs cannot be commissioned (a bad curve, one that misses the setpoint range); ``problems``: each."""
+
+    def __init__(self, problems: Iterable[str]) -> None:
+        self.problems = list(problems)
+        super().__init__("; ".join(self.problems))
+
+
+@dataclass(frozen=True, slots=True)
+class UltimatePoint:
+    """A flow loop's relay test: the ultimate gain (% valve per % flow) and period, as measured."""
+
+    loop: LoopName
+    ku: float
+    pu_s: float
+    amplitude_pct: float
+    relay_amplitude_pct: float
+    cycles: int
+
+
+@dataclass(frozen=True, slots=True)
+class LabCurve:
+    """The lab titration as read: its points (base_ml, pH), the sample it was taken on, the file, the curve."""
+
+    path: Path
+    sample_ml: float
+    points: tuple[tuple[float, float], ...]
+    curve: TitrationCurve
+
+
+@dataclass(frozen=True, slots=True)
+class Setting:
+    """One derived value: its key path in the config, the value and the comment saying what was measured."""
+
+    path: Path_
+    value: Any
+    why: str
+
+    @property
+    def key(self) -> str:
+        return ".".join(self.path)
+
+
+def read_lab_curve(path: Path, sample_ml: float, cfg: Config) -> LabCurve:
+    """The curve from the CSV (the characterizer's own reader and checks); CommissionError with each ``FILE:LINE``
+    problem, or if its pH range does not cover the setpoint limits."""
+    if not (math.isfinite(sample_ml) and sample_ml > 0.0):
+        raise CommissionError([f"--sample-ml: must be a positive volume, got {sample_ml:g}"])
+    points, problems = read_titration_csv(path)
+    if problems:
+        raise CommissionError(problems)
+    ch = CharacterizerConfig(titration=str(path), sample_ml=sample_ml, points=points)
+    sp = cfg.setpoint
+    problems = ch.setpoint_problems(sp.min, sp.max)
+    if problems:
+        raise CommissionError(problems)
+    curve = ch.to_params()
+    assert curve is not None
+    return LabCurve(path, sample_ml, tuple(points), curve)
+
+
+def feedforward_share(cfg: Config, acid_kappa: float, base_kappa: float) -> float:
+    """The stoichiometric share the feedforward computes from these cell readings (its static value); NaN: none."""
+    ff = cfg.strategy.feedforward.to_params()
+    c1 = kohlrausch_concentration(ff.acid_cell, acid_kappa)
+    c2 = kohlrausch_concentration(ff.base_cell, base_kappa)
+    if not (math.isfinite(c1) and math.isfinite(c2)) or 2.0 * c1 + c2 <= 0.0:
+        return math.nan
+    return 2.0 * c1 / (2.0 * c1 + c2)
+
+
+def tank_time_s(cfg: Config) -> float:
+    """τ = V/F: the mixer's volume (``strategy.model.tank_volume``) over the total flow (``strategy.hybrid``)."""
+    m = cfg.strategy.model
+    return m.tank_volume / cfg.strategy.hybrid.total_flow * m.flow_time_unit_s
+
+
+def proportional_gain(tau_s: float, pu_s: float) -> tuple[float, float]:
+    """(K, K before the bounds): crossover K/τ at ``CROSSOVER_FRACTION`` of 2π/Pu."""
+    k = CROSSOVER_FRACTION * 2.0 * math.pi / pu_s * tau_s
+    return min(max(k, GAIN_LIMITS[0]), GAIN_LIMITS[1]), k
+
+
+def flow_loop_settings(up: UltimatePoint) -> list[Setting]:
+    """Tyreus–Luyben PID gains from the relay test (derivative filter and limits stay the base config's)."""
+    g = tyreus_luyben(up.ku, up.pu_s, "PID")
+    what = f"relay test: Ku {up.ku:.3g}, Pu {up.pu_s:.3g} s ({up.cycles} cycles, a {up.amplitude_pct:.3g} %)"
+    loop = ("flow_loops", up.loop)
+    return [
+        Setting((*loop, "kp"), _round(g.kp), f"{what} → Tyreus–Luyben Kc = Ku/2.2"),
+        Setting((*loop, "ki"), _round(g.ki), f"Tyreus–Luyben Ki = Kc/Ti, Ti = 2.2·Pu = {2.2 * up.pu_s:.3g} s"),
+        Setting((*loop, "kd"), _round(g.kd), f"Tyreus–Luyben Kd = Kc·Td, Td = Pu/6.3 = {up.pu_s / 6.3:.3g} s"),
+    ]
+
+
+def derive(
+    cfg: Config,
+    lab: LabCurve,
+    titration: str,
+    ultimate: Mapping[LoopName, UltimatePoint] | None,
+    cells: tuple[float, float] | None,
+) -> list[Setting]:
+    """Every derived value of the tuned config, from the base ``cfg``, the ``lab`` curve (``titration``: its name
+    as the tuned config refers to it), the relay tests (None: ``--no-relay``, the base config's flow loops) and the
+    feed cells' mean readings (acid, base) at commissioning (None: not read). CommissionError when the curve's
+    shares over the setpoint range fall outside the share limits."""
+    h, sp, curve = cfg.strategy.hybrid, cfg.setpoint, lab.curve
+    out: list[Setting] = []
+    v = lab.sample_ml
+    span = f"{len(lab.points)} points, pH {lab.points[0][1]:g}–{lab.points[-1][1]:g} on {v:g} ml"
+    out.append(Setting(("strategy", "characterizer", "titration"), titration, f"lab titration: {span}"))
+    out.append(Setting(("strategy", "characterizer", "sample_ml"), v, "the lab sample's volume (--sample-ml)"))
+    lo, hi = curve.share_at(sp.min), curve.share_at(sp.max)
+    if not h.share_min < lo < hi < h.share_max:
+        raise CommissionError(
+            [
+                f"{lab.path}: the curve puts setpoint.min–max {sp.min:g}–{sp.max:g} at base shares {lo:.4f}–"
+                f"{hi:.4f}, outside strategy.hybrid.share_min–share_max {h.share_min:g}–{h.share_max:g}"
+            ]
+        )
+    s_sp, slope = curve.share_at(sp.value), curve.dshare_dph(sp.value)
+    at_sp = f"curve at the setpoint {sp.value:g}: share {s_sp:.5f}, d share/d pH {slope:.3g}"
+    ff = cfg.strategy.feedforward.enabled and cells is not None
+    s_ff = feedforward_share(cfg, *cells) if cells is not None else math.nan
+    if ff and cells is not None and h.share_min < s_ff < h.share_max:
+        ref, why = (
+            s_ff,
+            (
+                f"feedforward's stoichiometric share from the feed cells at commissioning ({cells[0]:.4g} / "
+                f"{cells[1]:.4g} mS/cm): the curve's share {s_sp:.5f} is then the one asked at the setpoint"
+            ),
+        )
+    else:
+        ref = curve.equivalence_share
+        why = "the curve's equivalence point (its steepest), the lab feeds' stoichiometric share"
+        if cfg.strategy.feedforward.enabled:
+            why += f" (feed cells gave no usable share: {s_ff:.4g})"
+    out.append(Setting(("strategy", "hybrid", "initial_base_share"), _round(ref, 7), why))
+    if not h.share_min < ref < h.share_max:
+        raise CommissionError([f"the reference share {ref:.4f} is outside the share limits"])
+    out.append(
+        Setting(
+            ("strategy", "hybrid", "trim_slope_ph"),
+            sp.value,
+            f"the operating setpoint: the trim's full speed at its slope ({at_sp})",
+        )
+    )
+    if cfg.strategy.buffer_estimation.enabled:
+        out.append(
+            Setting(
+                ("strategy", "buffer_estimation", "enabled"),
+                False,
+                "the online CO2 estimate corrects the formula's carbonate term; the lab curve holds the buffer",
+            )
+        )
+    tau = tank_time_s(cfg)
+    m = cfg.strategy.model
+    tau_why = f"τ = V/F = {m.tank_volume:g}/{h.total_flow:g} = {tau:.0f} s (strategy.model.tank_volume, total_flow)"
+    if ultimate:
+        for loop in ("acid", "base"):
+            if loop in ultimate:
+                out += flow_loop_settings(ultimate[loop])
+        pu = max(u.pu_s for u in ultimate.values())
+        k, raw = proportional_gain(tau, pu)
+        clipped = "" if k == raw else f", {raw:.3g} held to {GAIN_LIMITS[0]:g}–{GAIN_LIMITS[1]:g}"
+        out.append(
+            Setting(
+                ("strategy", "hybrid", "proportional_gain"),
+                _round(k, 3),
+                f"crossover K/τ at {CROSSOVER_FRACTION:g}·2π/Pu, slower flow loop Pu {pu:.3g} s, {tau_why}{clipped}",
+            )
+        )
+    return out
+
+
+def _round(x: float, digits: int = 4) -> float:
+    """``digits`` significant figures: a tuned value is no more precise than the measurement behind it."""
+    if x == 0.0 or not math.isfinite(x):
+        return x
+    return round(x, digits - 1 - math.floor(math.log10(abs(x))))
+
+
+def relative_name(target: Path, out: Path) -> str:
+    """``target`` as the tuned config names it: relative to the config's directory (posix separators)."""
+    return Path(os.path.relpath(target.resolve(), out.resolve().parent)).as_posix()
+
+
+def tuned_data(cfg: Config, settings: Iterable[Setting]) -> dict[str, Any]:
+    """The base config's data with the derived values set; the curve's points left for loading to read."""
+    data = cfg.model_dump(mode="json")
+    for s in settings:
+        node = data
+        for k in s.path[:-1]:
+            node = node[k]
+        node[s.path[-1]] = s.value
+    data["strategy"]["characterizer"]["points"] = None
+    return data
+
+
+def check_tuned(text: str, out: Path, expected: Mapping[str, Any]) -> Config:
+    """Load the rendered file as ``phplc`` would (from ``out``'s directory) and check it is ``expected``."""
+    import tomllib
+
+    cfg = parse_config(tomllib.loads(text), str(out), out.resolve().parent)
+    got = cfg.model_dump(mode="json")
+    got["strategy"]["characterizer"]["points"] = None
+    if got != expected:
+        diff = sorted(k for k in expected if got.get(k) != expected[k])
+        raise CommissionError([f"internal: the rendered config does not reload as derived (sections {diff})"])
+    return cfg

@@ -1,0 +1,195 @@
+"""``phplc commission`` on the plant: read the valves, the feed cells, relay-test both flow loops, put the valves back.
+
+The imperative shell of the commissioning method (``phplc.tools.commission`` is its pure core). Before anything is
+written the valve commands are read back; whatever happens after (a relay test that does not oscillate, a bad
+reading, SIGINT), the valves are written back to those commands before this returns or raises, and the error says
+whether that write went through.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from ..config import Config
+from ..engine.clock import Clock, ConfigMismatch, RealtimeClock, prepare_lockstep
+from ..io.modbus import TagIO
+from .autotune import AutotuneError, AutotuneResult, AutotuneSettings, run_autotune
+from .commission import LoopName, UltimatePoint
+
+
+class SessionError(RuntimeError):
+    """Commissioning on the plant stopped. ``usage``: the I/O was missing or refused before anything was written
+    (exit 2); otherwise a test failed (exit 1). ``restored``: the valves' commands were written back (None:
+    nothing had been written)."""
+
+    def __init__(self, message: str, *, usage: bool = False, restored: bool | None = None) -> None:
+        super().__init__(message)
+        self.usage = usage
+        self.restored = restored
+
+
+@dataclass(frozen=True, slots=True)
+class RelayOptions:
+    """How the flow loops are relay-tested (``phplc autotune``'s settings, applied to both)."""
+
+    bias_pct: float = 50.0
+    amplitude_pct: float = 40.0
+    max_duration_s: float = 1200.0
+    connect_wait_s: float = 5.0
+
+
+@dataclass
+class SessionResult:
+    valves: tuple[float, float]  # the commands found (acid, base), %, written back at the end
+    cells: tuple[float, float] | None  # the feed cells' mean readings (acid, base), mS/cm
+    relays: dict[LoopName, AutotuneResult] = field(default_factory=dict)
+    restored: bool = False
+
+    def ultimate(self) -> dict[LoopName, UltimatePoint]:
+        return {
+            loop: UltimatePoint(
+                loop,
+                r.analysis.ku,
+                r.analysis.pu_s,
+                r.analysis.amplitude_pct,
+                r.analysis.relay_amplitude_pct,
+                r.analysis.cycles,
+            )
+            for loop, r in self.relays.items()
+        }
+
+
+CELL_WINDOW_S = 20.0
+"""How long the feed cells are averaged at the start (with the valves left as found): their noise is filtered."""
+
+
+def run_session(
+    cfg: Config,
+    *,
+    relay: bool,
+    options: RelayOptions = RelayOptions(),
+    stop: threading.Event | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> SessionResult:
+    """Measure what the method needs on ``cfg``'s I/O; the valves end where they were found (see the module)."""
+    say = progress or (lambda _msg: None)
+    stop = stop or threading.Event()
+    b = cfg.bindings
+    if relay and b.acid_valve is None:
+        raise SessionError("the relay tests drive both valves: needs bindings.acid_valve (or --no-relay)", usage=True)
+    cell_tags = [b.acid_conductivity, b.base_conductivity]
+    want_cells = cfg.strategy.feedforward.enabled and None not in cell_tags
+    io = TagIO(cfg, [cfg.tag(t) for t in cell_tags if t is not None and want_cells])
+    try:
+        if not io.start(wait_s=options.connect_wait_s):
+            names = ", ".join(f"{d.name} {d.host}:{d.port}" for d in cfg.devices)
+            raise SessionError(
+                f"the I/O did not answer within {options.connect_wait_s:g} s ({names}): nothing was written", usage=True
+            )
+        found = _read_valves(cfg, io)
+        say(f"valves found at acid {found[0]:.2f} %, base {found[1]:.2f} %: they are put back at the end")
+        result = SessionResult(found, None)
+        try:
+            if want_cells:
+                result.cells = _read_cells(cfg, io, found, stop)
+                say(f"feed cells: acid {result.cells[0]:.4g} mS/cm, base {result.cells[1]:.4g} mS/cm")
+            if relay:
+                for loop in ("acid", "base"):
+                    result.relays[loop] = _relay(cfg, loop, found, options, stop, say)
+        except BaseException as exc:
+            restored = _restore(cfg, io, found)
+            if isinstance(exc, SessionError):
+                exc.restored = restored
+                raise
+            if isinstance(exc, AutotuneError | ValueError):
+                raise SessionError(str(exc), restored=restored) from exc
+            if isinstance(exc, ConfigMismatch):
+                raise SessionError(str(exc), usage=True, restored=restored) from exc
+            raise
+        result.restored = _restore(cfg, io, found)
+        if not result.restored:
+            raise SessionError("the valves' commands could not be written back", restored=False)
+        say(f"valves put back to acid {found[0]:.2f} %, base {found[1]:.2f} %")
+        return result
+    finally:
+        io.close()
+
+
+def _read_valves(cfg: Config, io: TagIO) -> tuple[float, float]:
+    b = cfg.bindings
+    values = []
+    for tag in (b.acid_valve, b.base_valve):
+        v = 0.0 if tag is None else io.read_tag(tag)
+        if not math.isfinite(v):
+            raise SessionError(f"cannot read the valve command {tag!r} back: nothing was written", usage=True)
+        values.append(v)
+    return values[0], values[1]
+
+
+def _clock(cfg: Config, io: TagIO) -> Clock:
+    return prepare_lockstep(cfg, io) if cfg.scan.clock == "lockstep" else RealtimeClock(cfg.scan.period_s)
+
+
+def _read_cells(cfg: Config, io: TagIO, found: tuple[float, float], stop: threading.Event) -> tuple[float, float]:
+    """The feed cells' mean over ``CELL_WINDOW_S`` of scans, the valves held where they were found."""
+    b = cfg.bindings
+    assert b.acid_conductivity is not None and b.base_conductivity is not None
+    clock = _clock(cfg, io)
+    clock.start()
+    outputs = b.output_values(*found)
+    sums, n = [0.0, 0.0], 0
+    for _ in range(max(1, round(CELL_WINDOW_S / cfg.scan.period_s))):
+        if stop.is_set():
+            raise SessionError("interrupted")
+        clock.wait()
+        res = io.read_all()
+        values = [res.values[b.acid_conductivity], res.values[b.base_conductivity]]
+        if not res.comm_ok or not all(v.good for v in values):
+            raise SessionError(f"bad feed cell reading ({'; '.join(res.failures) or 'quality'})")
+        sums = [s + v.value for s, v in zip(sums, values, strict=True)]
+        n += 1
+        failures = io.write({**outputs, **clock.step_outputs()})
+        clock.after_write(not failures)
+        if failures:
+            raise SessionError(f"output write failed ({'; '.join(failures)})")
+    return sums[0] / n, sums[1] / n
+
+
+def _relay(
+    cfg: Config,
+    loop: LoopName,
+    found: tuple[float, float],
+    o: RelayOptions,
+    stop: threading.Event,
+    say: Callable[[str], None],
+) -> AutotuneResult:
+    """One loop's relay test, the other valve held at the command it was found at; Tyreus–Luyben reported."""
+    settings = AutotuneSettings(
+        loop=loop,
+        bias_pct=o.bias_pct,
+        amplitude_pct=o.amplitude_pct,
+        hold_pct=min(100.0, max(0.0, found[1] if loop == "acid" else found[0])),
+        max_duration_s=o.max_duration_s,
+        settle_max_s=min(600.0, o.max_duration_s),
+        rule="tl-pid",
+        connect_wait_s=o.connect_wait_s,
+    )
+    return run_autotune(cfg, settings, stop=stop, progress=say)
+
+
+def _restore(cfg: Config, io: TagIO, found: tuple[float, float], retry_wait_s: float = 2.0) -> bool:
+    """The valves back to the commands found; after a comm failure, once more when the links are back."""
+    outputs = cfg.bindings.output_values(*found)
+    try:
+        if not io.write(outputs):
+            return True
+        deadline = time.monotonic() + retry_wait_s
+        for link in io.links.values():
+            link.wait_up(max(0.0, deadline - time.monotonic()))
+        return not io.write(outputs)
+    except Exception:  # the way out must not raise over the original error
+        return False
