@@ -1,0 +1,333 @@
+"""``phplc commission``: the method's pure derivation, the commented TOML it writes, and the command over Modbus TCP
+against the emulator — a tuned config that loads and runs, and each refusal with the valves left where they were."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from phplc.config import Config, load_config
+from phplc.control.pid import tyreus_luyben
+from phplc.io.modbus import TagIO
+from phplc.tools.commission import (
+    CROSSOVER_FRACTION,
+    CommissionError,
+    UltimatePoint,
+    check_tuned,
+    derive,
+    feedforward_share,
+    read_lab_curve,
+    relative_name,
+    tuned_data,
+)
+from phplc.tools.config_toml import render_toml
+from plant_emulator.devices.server import ThreadedEmulator
+
+from .conftest import EMULATOR_TOML, ROOT, EmulatorFactory, controller_config
+
+PILOT_CURVE = ROOT / "docs" / "plants" / "lab-titration-pilot.csv"
+FOUND = {"acid_valve_cmd": 31.5, "base_valve_cmd": 44.25}  # where the tests leave the valves before commissioning
+
+
+def relays() -> dict[str, UltimatePoint]:
+    return {
+        "acid": UltimatePoint("acid", 17.6, 33.4, 2.9, 40.0, 4),
+        "base": UltimatePoint("base", 18.2, 35.0, 2.8, 40.0, 4),
+    }
+
+
+# --- the method, pure ---------------------------------------------------------------------------------------------
+
+
+def test_derivation_from_curve_relays_and_cells(tmp_path: Path) -> None:
+    cfg = controller_config(5020, tmp_path)
+    lab = read_lab_curve(PILOT_CURVE, 100.0, cfg)
+    cells = (39.4, 11.5)
+    got = {s.key: s for s in derive(cfg, lab, "lab.csv", relays(), cells)}  # type: ignore[arg-type]
+    g = tyreus_luyben(17.6, 33.4, "PID")
+    assert got["flow_loops.acid.kp"].value == pytest.approx(g.kp, rel=1e-3)
+    assert got["flow_loops.acid.ki"].value == pytest.approx(g.ki, rel=1e-3)
+    assert got["flow_loops.acid.kd"].value == pytest.approx(g.kd, rel=1e-3)
+    assert "Ku 17.6, Pu 33.4 s" in got["flow_loops.acid.kp"].why
+    assert got["flow_loops.base.kp"].value == pytest.approx(18.2 / 2.2, rel=1e-3)
+    # The share loop's crossover at the fraction of the slower loop's (35 s) ultimate frequency, τ = 2.5 L/0.75 L/min.
+    k = CROSSOVER_FRACTION * 2 * math.pi / 35.0 * 200.0
+    assert got["strategy.hybrid.proportional_gain"].value == pytest.approx(k, rel=1e-3)
+    assert "Pu 35 s" in got["strategy.hybrid.proportional_gain"].why
+    # The reference share: the feedforward's from the cells read at commissioning.
+    s_ff = feedforward_share(cfg, *cells)
+    assert 0.6 < s_ff < 0.7
+    assert got["strategy.hybrid.initial_base_share"].value == pytest.approx(s_ff, abs=1e-6)
+    assert got["strategy.hybrid.trim_slope_ph"].value == cfg.setpoint.value
+    assert got["strategy.buffer_estimation.enabled"].value is False  # refused beside a curve
+    assert got["strategy.characterizer.titration"].value == "lab.csv"
+    assert got["strategy.characterizer.sample_ml"].value == 100.0
+    # Without cells (or feedforward): the curve's equivalence point; without relays: no flow loop or gain key.
+    bare = {s.key: s for s in derive(cfg, lab, "lab.csv", None, None)}
+    assert bare["strategy.hybrid.initial_base_share"].value == pytest.approx(lab.curve.equivalence_share, rel=1e-6)
+    assert not any(k.startswith("flow_loops") or k.endswith("proportional_gain") for k in bare)
+
+
+def test_a_curve_that_misses_the_setpoint_limits_is_refused(tmp_path: Path) -> None:
+    lines = PILOT_CURVE.read_text().splitlines()
+    short = tmp_path / "short.csv"
+    short.write_text("\n".join(ln for ln in lines if ln.startswith(("#", "base")) or float(ln.split(",")[1]) < 11.5))
+    with pytest.raises(CommissionError, match=r"short\.csv: the curve's pH 1\.2\d*–11\.\d+ does not cover"):
+        read_lab_curve(short, 100.0, controller_config(5020, tmp_path))
+
+
+def test_csv_errors_name_file_and_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_text("# a comment\nbase_ml,ph\n0,2.0\n1,2.5\n2,x\n3,2.4\n")
+    with pytest.raises(CommissionError) as info:
+        read_lab_curve(bad, 100.0, controller_config(5020, tmp_path))
+    assert f"{bad}:5: not a number in '2,x'" in info.value.problems
+    assert any(p.startswith(f"{bad}:6: pH 2.4 does not rise") for p in info.value.problems)
+
+
+def test_rendered_toml_reloads_to_the_derived_config_with_comments(tmp_path: Path) -> None:
+    cfg = controller_config(5020, tmp_path)
+    out = tmp_path / "sub" / "tuned.toml"
+    out.parent.mkdir()
+    lab = read_lab_curve(PILOT_CURVE, 100.0, cfg)
+    name = relative_name(PILOT_CURVE, out)
+    assert not Path(name).is_absolute() and (out.parent / name).resolve() == PILOT_CURVE.resolve()
+    settings = derive(cfg, lab, name, relays(), (39.4, 11.5))  # type: ignore[arg-type]
+    data = tuned_data(cfg, settings)
+    text = render_toml(data, {s.path: f"commissioned: {s.why}" for s in settings}, ["header"])
+    tuned = check_tuned(text, out, data)
+    assert tuned.strategy.characterizer.points == [tuple(p) for p in lab.points]
+    assert tomllib.loads(text)["strategy"]["characterizer"].get("points") is None  # read from the file on load
+    assert_commented(text, [s.key for s in settings])
+    with pytest.raises(CommissionError, match="does not reload as derived"):
+        check_tuned(text.replace("proportional_gain = ", "proportional_gain = 1"), out, data)
+
+
+def assert_commented(text: str, keys: list[str]) -> None:
+    """Each key sits in its table with a ``# commissioned:`` comment block right above it."""
+    table = ""
+    lines = text.splitlines()
+    found = set()
+    for i, line in enumerate(lines):
+        if line.startswith("["):
+            table = line.strip("[]")
+            continue
+        key = line.split(" = ")[0]
+        if f"{table}.{key}" in keys:
+            j = i - 1
+            while lines[j].startswith("# ") and not lines[j].startswith("# commissioned:"):
+                j -= 1
+            assert lines[j].startswith("# commissioned:"), (table, key)
+            found.add(f"{table}.{key}")
+    assert found == set(keys)
+
+
+# --- the command over Modbus TCP ----------------------------------------------------------------------------------
+
+
+def commission(config: Path, *args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "phplc.cli", "commission", "--config", str(config), *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+
+
+def base_file(tmp_path: Path, port: int) -> Path:
+    path = tmp_path / "base.toml"
+    text = EMULATOR_TOML.read_text().replace("port = 5020", f"port = {port}")
+    path.write_text(text.replace('directory = "logs"', f'directory = "{tmp_path / "logs"}"'))
+    return path
+
+
+def set_valves(cfg: Config) -> None:
+    io = TagIO(cfg, [])
+    try:
+        assert io.start(wait_s=5.0)
+        assert io.write(FOUND) == []
+    finally:
+        io.close()
+
+
+def holding(emu: ThreadedEmulator, name: str) -> float:
+    device = emu.server.device
+    return emu.call(lambda: device.holding_value(name))
+
+
+def assert_valves_where_found(emu: ThreadedEmulator) -> None:
+    assert {k: holding(emu, k) for k in FOUND} == FOUND
+
+
+def test_commission_writes_a_config_that_loads_and_runs(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    emu = make_emulator(lockstep=True, seed=21)
+    base = base_file(tmp_path, emu.port)
+    set_valves(load_config(base))
+    out = tmp_path / "tuned" / "pilot.toml"
+    out.parent.mkdir()
+    res = commission(base, "--titration", str(PILOT_CURVE), "--out", str(out), "--json")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert_valves_where_found(emu)
+    doc = json.loads(res.stdout)
+    keys = {s["key"]: s for s in doc["settings"]}
+    ku, pu = doc["relay"]["acid"]["ku"], doc["relay"]["acid"]["pu_s"]
+    assert 15.0 < ku < 21.0 and 29.0 < pu < 37.0  # the paper's ultimate point, Ku 18, Pu 33 s
+    assert keys["flow_loops.acid.kp"]["value"] == pytest.approx(ku / 2.2, rel=1e-3)
+    assert f"Ku {ku:.3g}, Pu {pu:.3g} s" in keys["flow_loops.acid.kp"]["why"]
+    assert doc["valves_found"] == [FOUND["acid_valve_cmd"], FOUND["base_valve_cmd"]]
+    text = out.read_text()
+    assert_commented(text, list(keys))
+    tuned = load_config(out)
+    name = str(tuned.strategy.characterizer.titration)
+    assert not Path(name).is_absolute() and (out.parent / name).resolve() == PILOT_CURVE.resolve()
+    assert tuned.flow_loops.base.kp == keys["flow_loops.base.kp"]["value"]
+    assert tuned.strategy.hybrid.initial_base_share == keys["strategy.hybrid.initial_base_share"]["value"]
+    assert (
+        doc["cells"] is not None and "feed cells at commissioning" in keys["strategy.hybrid.initial_base_share"]["why"]
+    )
+    check = subprocess.run(
+        [sys.executable, "-m", "phplc.cli", "check-config", str(out)], cwd=ROOT, capture_output=True, text=True
+    )
+    assert check.returncode == 0 and "characterizer: titration" in check.stdout, check.stderr
+    run = subprocess.run(
+        [sys.executable, "-m", "phplc.cli", "run", "--config", str(out), "--duration", "20"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert list((tmp_path / "logs").glob("*.mcap"))
+
+
+def test_no_relay_keeps_the_base_flow_loops(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    emu = make_emulator(lockstep=True, seed=22)
+    base = base_file(tmp_path, emu.port)
+    set_valves(load_config(base))
+    out = tmp_path / "tuned.toml"
+    res = commission(base, "--titration", str(PILOT_CURVE), "--out", str(out), "--no-relay")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "strategy.hybrid.initial_base_share" in res.stdout and "flow_loops" not in res.stdout
+    tuned, was = load_config(out), load_config(base)
+    assert tuned.flow_loops == was.flow_loops
+    assert tuned.strategy.hybrid.proportional_gain == was.strategy.hybrid.proportional_gain
+    assert_valves_where_found(emu)
+
+
+def unused_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_missing_io_is_refused_and_nothing_written(tmp_path: Path) -> None:
+    port = unused_port()
+    out = tmp_path / "tuned.toml"
+    res = commission(base_file(tmp_path, port), "--titration", str(PILOT_CURVE), "--out", str(out))
+    assert res.returncode == 2, res.stderr
+    assert "did not answer" in res.stderr and f"127.0.0.1:{port}" in res.stderr and "nothing was written" in res.stderr
+    assert not out.exists() and res.stdout == ""
+
+
+def test_a_curve_not_covering_the_setpoint_is_refused_before_the_plant_is_touched(
+    make_emulator: EmulatorFactory, tmp_path: Path
+) -> None:
+    emu = make_emulator(lockstep=True, seed=23)
+    base = base_file(tmp_path, emu.port)
+    set_valves(load_config(base))
+    counter = holding(emu, "step")
+    short = tmp_path / "short.csv"
+    lines = PILOT_CURVE.read_text().splitlines()
+    short.write_text("\n".join(ln for ln in lines if ln.startswith(("#", "base")) or float(ln.split(",")[1]) < 11.0))
+    out = tmp_path / "tuned.toml"
+    res = commission(base, "--titration", str(short), "--out", str(out))
+    assert res.returncode == 2
+    assert f"{short}: the curve's pH" in res.stderr and "setpoint.min–max 2–12" in res.stderr
+    assert not out.exists()
+    assert holding(emu, "step") == counter  # the plant never advanced
+    assert_valves_where_found(emu)
+
+
+def test_csv_errors_exit_2_with_file_and_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_text("base_ml;ph\n0,2\n")
+    res = commission(base_file(tmp_path, unused_port()), "--titration", str(bad), "--out", str(tmp_path / "t.toml"))
+    assert res.returncode == 2
+    assert f"{bad}:1: the header must be 'base_ml,ph'" in res.stderr
+
+
+def test_a_relay_that_does_not_oscillate_is_refused_valves_put_back(
+    make_emulator: EmulatorFactory, tmp_path: Path
+) -> None:
+    emu = make_emulator(lockstep=True, seed=24)
+    base = base_file(tmp_path, emu.port)
+    set_valves(load_config(base))
+    out = tmp_path / "tuned.toml"
+    # ±0.5 % is inside the valves' 2.5 % play: the stem never moves, the flow only shows its meter noise.
+    res = commission(
+        base, "--titration", str(PILOT_CURVE), "--out", str(out), "--amplitude", "0.5", "--max-duration", "400"
+    )
+    assert res.returncode == 1, res.stderr[-3000:]
+    assert "no ultimate point" in res.stderr and "(valves put back)" in res.stderr
+    assert not out.exists()
+    assert_valves_where_found(emu)
+
+
+def test_sigint_in_realtime_puts_the_valves_back(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    emu = make_emulator(lockstep=False, seed=25)
+    base = base_file(tmp_path, emu.port)
+    set_valves(load_config(base))
+    out = tmp_path / "tuned.toml"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "phplc.cli",
+            "commission",
+            "--config",
+            str(base),
+            "--titration",
+            str(PILOT_CURVE),
+            "--out",
+            str(out),
+            "--clock",
+            "realtime",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stderr is not None
+    deadline = time.monotonic() + 60
+    seen: list[str] = []
+    while not any("waiting for the flow" in line for line in seen):
+        assert proc.poll() is None and time.monotonic() < deadline, seen
+        seen.append(proc.stderr.readline())
+    time.sleep(0.5)
+    assert holding(emu, "acid_valve_cmd") == 50.0  # the acid relay test is under way
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 1, stderr
+    assert "interrupted (valves put back)" in stderr and stdout == ""
+    assert not out.exists()
+    assert_valves_where_found(emu)
+
+
+def test_commission_is_in_the_help() -> None:
+    out = subprocess.run([sys.executable, "-m", "phplc.cli", "--help"], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0 and "commission" in out.stdout
+    sub = subprocess.run(
+        [sys.executable, "-m", "phplc.cli", "commission", "--help"], cwd=ROOT, capture_output=True, text=True
+    )
+    assert sub.returncode == 0 and "--titration" in sub.stdout and "Exit 0" in sub.stdout
