@@ -22,6 +22,7 @@ from ..tools.commission import (
     Setting,
     check_tuned,
     derive,
+    fit_tank_volume,
     read_lab_curve,
     relative_name,
     tuned_data,
@@ -51,6 +52,13 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bias", type=float, default=50.0, help="relay centre, %% valve (default 50)")
     p.add_argument("--amplitude", type=float, default=40.0, help="relay half swing, %% valve (default 40)")
     p.add_argument("--max-duration", type=float, default=1200.0, help="scan-time limit of each relay test, s")
+    p.add_argument(
+        "--tank-test",
+        type=float,
+        default=600.0,
+        help="after the relay tests, record the tank's return this long, s, to measure its volume (0: none, keep "
+        "strategy.model.tank_volume; default 600)",
+    )
     p.add_argument("--json", action="store_true", help="print the derived values as JSON instead of a table")
 
 
@@ -101,7 +109,7 @@ def cmd_commission(args: argparse.Namespace) -> int:
         session = run_session(
             cfg,
             relay=not args.no_relay,
-            options=RelayOptions(args.bias, args.amplitude, args.max_duration),
+            options=RelayOptions(args.bias, args.amplitude, args.max_duration, tank_test_s=args.tank_test),
             stop=stop,
             progress=lambda m: print(f"phplc commission: {m}", file=sys.stderr, flush=True),
         )
@@ -112,7 +120,12 @@ def cmd_commission(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     try:
-        settings = derive(cfg, lab, relative_name(lab.path, out), session.ultimate() or None, session.cells)
+        tank = None
+        if session.tank is not None:
+            r = session.tank
+            unit = cfg.strategy.model.flow_time_unit_s
+            tank = fit_tank_volume(r.t_s, r.ph, r.acid_flow, r.base_flow, lab.curve, unit)
+        settings = derive(cfg, lab, relative_name(lab.path, out), session.ultimate() or None, session.cells, tank)
         text, expected = render(cfg, args, lab, settings, session)
         check_tuned(text, out, expected)
     except (CommissionError, ConfigError) as exc:

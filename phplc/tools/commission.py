@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -119,10 +119,99 @@ def feedforward_share(cfg: Config, acid_kappa: float, base_kappa: float) -> floa
     return 2.0 * c1 / (2.0 * c1 + c2)
 
 
-def tank_time_s(cfg: Config) -> float:
-    """τ = V/F: the mixer's volume (``strategy.model.tank_volume``) over the total flow (``strategy.hybrid``)."""
+@dataclass(frozen=True, slots=True)
+class TankFit:
+    """The mixer's volume from the tank test: V (flow-tag volume units), the tank's base share at the start of the
+    record, the rms misfit in share, how many readings, and the span of share they covered."""
+
+    volume: float
+    initial_share: float
+    rms: float
+    samples: int
+    span: float
+
+    @property
+    def ok(self) -> bool:
+        """The record says something: it moved by ten times the misfit (else the volume is a guess)."""
+        return self.samples >= 20 and self.span >= 10.0 * self.rms and math.isfinite(self.volume)
+
+
+#: Bounds of the volume search, as the residence time V/F at the record's mean flow: 1 s to 10 h.
+TANK_TIME_BOUNDS_S = (1.0, 36000.0)
+
+
+def fit_tank_volume(
+    t_s: Sequence[float],
+    ph: Sequence[float],
+    acid_flow: Sequence[float],
+    base_flow: Sequence[float],
+    curve: TitrationCurve,
+    flow_time_unit_s: float,
+) -> TankFit | None:
+    """The tank's volume from its return to the valves' commands after the relay tests, on the lab curve's axis.
+
+    With the curve, a reading's pH is the tank's base share s = curve.share_at(pH), and a stirred tank mixes
+    linearly in s: V·ds/dt = F_base − s·(F_acid + F_base) with the measured flows, whatever the chemistry. For a
+    trial V the record's s(t) is s(0)·Φ(t) + r(t) (Φ the decay, r the response to the flows), so the best s(0) is
+    a linear least-squares fit and V a one-dimensional search (golden section on log V). Readings outside the
+    curve's pH range are not used (the share there is extrapolation). None: too few usable readings.
+    """
+    n = len(t_s)
+    if n < 3 or not (len(ph) == len(acid_flow) == len(base_flow) == n):
+        return None
+    lo_ph, hi_ph = curve.phs[0], curve.phs[-1]
+    meas = [curve.share_at(p) if lo_ph <= p <= hi_ph else math.nan for p in ph]
+    use = [i for i in range(n) if math.isfinite(meas[i])]
+    q = [max(a + b, 0.0) for a, b in zip(acid_flow, base_flow, strict=True)]
+    mean_q = sum(q) / n
+    if len(use) < 3 or mean_q <= 0.0:
+        return None
+
+    def residual(volume: float) -> tuple[float, float]:
+        """(sum of squares, s(0)) for this volume: Φ and r by exact steps of the linear ODE between readings."""
+        phi, r = [1.0] * n, [0.0] * n
+        for k in range(1, n):
+            dt = (t_s[k] - t_s[k - 1]) / flow_time_unit_s
+            qk, bk = q[k - 1], base_flow[k - 1]
+            decay = math.exp(-qk * dt / volume)
+            target = bk / qk if qk > 0.0 else r[k - 1]
+            phi[k] = phi[k - 1] * decay
+            r[k] = r[k - 1] * decay + target * (1.0 - decay)
+        sxx = sum(phi[i] * phi[i] for i in use)
+        s0 = sum(phi[i] * (meas[i] - r[i]) for i in use) / sxx
+        return sum((s0 * phi[i] + r[i] - meas[i]) ** 2 for i in use), s0
+
+    to_v = mean_q / flow_time_unit_s  # V = τ·F
+    a, b = math.log(TANK_TIME_BOUNDS_S[0] * to_v), math.log(TANK_TIME_BOUNDS_S[1] * to_v)
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = residual(math.exp(c))[0], residual(math.exp(d))[0]
+    for _ in range(80):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = residual(math.exp(c))[0]
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = residual(math.exp(d))[0]
+    volume = math.exp(0.5 * (a + b))
+    ss, s0 = residual(volume)
+    at_bound = (
+        min(
+            abs(math.log(volume) - x)
+            for x in (math.log(TANK_TIME_BOUNDS_S[0] * to_v), math.log(TANK_TIME_BOUNDS_S[1] * to_v))
+        )
+        < 1e-3
+    )
+    span = max(meas[i] for i in use) - min(meas[i] for i in use)
+    return TankFit(math.nan if at_bound else volume, s0, math.sqrt(ss / len(use)), len(use), span)
+
+
+def tank_time_s(cfg: Config, volume: float | None = None) -> float:
+    """τ = V/F: the mixer's volume (measured, or ``strategy.model.tank_volume``) over ``strategy.hybrid``'s total."""
     m = cfg.strategy.model
-    return m.tank_volume / cfg.strategy.hybrid.total_flow * m.flow_time_unit_s
+    return (m.tank_volume if volume is None else volume) / cfg.strategy.hybrid.total_flow * m.flow_time_unit_s
 
 
 def proportional_gain(tau_s: float, pu_s: float) -> tuple[float, float]:
@@ -149,11 +238,13 @@ def derive(
     titration: str,
     ultimate: Mapping[LoopName, UltimatePoint] | None,
     cells: tuple[float, float] | None,
+    tank: TankFit | None = None,
 ) -> list[Setting]:
     """Every derived value of the tuned config, from the base ``cfg``, the ``lab`` curve (``titration``: its name
     as the tuned config refers to it), the relay tests (None: ``--no-relay``, the base config's flow loops) and the
-    feed cells' mean readings (acid, base) at commissioning (None: not read). CommissionError when the curve's
-    shares over the setpoint range fall outside the share limits."""
+    feed cells' mean readings (acid, base) at commissioning (None: not read) and the tank test (None: not run;
+    one that says nothing, ``not tank.ok``, leaves ``strategy.model.tank_volume`` as it was). CommissionError when
+    the curve's shares over the setpoint range fall outside the share limits."""
     h, sp, curve = cfg.strategy.hybrid, cfg.setpoint, lab.curve
     out: list[Setting] = []
     v = lab.sample_ml
@@ -203,9 +294,25 @@ def derive(
                 "the online CO2 estimate corrects the formula's carbonate term; the lab curve holds the buffer",
             )
         )
-    tau = tank_time_s(cfg)
     m = cfg.strategy.model
-    tau_why = f"τ = V/F = {m.tank_volume:g}/{h.total_flow:g} = {tau:.0f} s (strategy.model.tank_volume, total_flow)"
+    if tank is not None and tank.ok:
+        volume = _round(tank.volume, 3)
+        out.append(
+            Setting(
+                ("strategy", "model", "tank_volume"),
+                volume,
+                f"tank test: the share's return after the relay tests (V·ds/dt = F_base − s·F on the curve's axis, "
+                f"{tank.samples} readings over a share span {tank.span:.3g}, rms misfit {tank.rms:.2g})",
+            )
+        )
+        tau = tank_time_s(cfg, volume)
+        tau_why = f"τ = V/F = {volume:g}/{h.total_flow:g} = {tau:.0f} s (V from the tank test)"
+    else:
+        tau = tank_time_s(cfg)
+        told = (
+            "no tank test" if tank is None else f"the tank test said nothing (span {tank.span:.2g}, rms {tank.rms:.2g})"
+        )
+        tau_why = f"τ = V/F = {m.tank_volume:g}/{h.total_flow:g} = {tau:.0f} s (strategy.model.tank_volume: {told})"
     if ultimate:
         for loop in ("acid", "base"):
             if loop in ultimate:

@@ -40,6 +40,17 @@ class RelayOptions:
     amplitude_pct: float = 40.0
     max_duration_s: float = 1200.0
     connect_wait_s: float = 5.0
+    tank_test_s: float = 600.0  # after the relay tests: the tank's return, valves back where found (0: none)
+
+
+@dataclass
+class TankRecord:
+    """The tank test: scan time, pH and both flows, every scan, with the valves back at the commands found."""
+
+    t_s: list[float] = field(default_factory=list)
+    ph: list[float] = field(default_factory=list)
+    acid_flow: list[float] = field(default_factory=list)
+    base_flow: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -48,6 +59,7 @@ class SessionResult:
     cells: tuple[float, float] | None  # the feed cells' mean readings (acid, base), mS/cm
     relays: dict[LoopName, AutotuneResult] = field(default_factory=dict)
     restored: bool = False
+    tank: TankRecord | None = None  # the tank test's record (after the relay tests)
 
     def ultimate(self) -> dict[LoopName, UltimatePoint]:
         return {
@@ -83,7 +95,8 @@ def run_session(
         raise SessionError("the relay tests drive both valves: needs bindings.acid_valve (or --no-relay)", usage=True)
     cell_tags = [b.acid_conductivity, b.base_conductivity]
     want_cells = cfg.strategy.feedforward.enabled and None not in cell_tags
-    io = TagIO(cfg, [cfg.tag(t) for t in cell_tags if t is not None and want_cells])
+    reads = [b.ph, b.acid_flow, b.base_flow, *(t for t in cell_tags if t is not None and want_cells)]
+    io = TagIO(cfg, [cfg.tag(t) for t in reads])
     try:
         if not io.start(wait_s=options.connect_wait_s):
             names = ", ".join(f"{d.name} {d.host}:{d.port}" for d in cfg.devices)
@@ -100,6 +113,9 @@ def run_session(
             if relay:
                 for loop in ("acid", "base"):
                     result.relays[loop] = _relay(cfg, loop, found, options, stop, say)
+                if options.tank_test_s > 0.0:
+                    say(f"tank test: valves back where found, the tank's return recorded for {options.tank_test_s:g} s")
+                    result.tank = _tank_test(cfg, io, found, options.tank_test_s, stop)
         except BaseException as exc:
             restored = _restore(cfg, io, found)
             if isinstance(exc, SessionError):
@@ -157,6 +173,35 @@ def _read_cells(cfg: Config, io: TagIO, found: tuple[float, float], stop: thread
         if failures:
             raise SessionError(f"output write failed ({'; '.join(failures)})")
     return sums[0] / n, sums[1] / n
+
+
+def _tank_test(
+    cfg: Config, io: TagIO, found: tuple[float, float], duration_s: float, stop: threading.Event
+) -> TankRecord:
+    """Hold the valves at the commands found and record pH and flows (a bad pH reading is NaN, left out)."""
+    b = cfg.bindings
+    clock = _clock(cfg, io)
+    clock.start()
+    outputs = b.output_values(*found)
+    rec = TankRecord()
+    for _ in range(max(1, round(duration_s / cfg.scan.period_s))):
+        if stop.is_set():
+            raise SessionError("interrupted")
+        tick = clock.wait()
+        res = io.read_all()
+        flows = [res.values[b.acid_flow], res.values[b.base_flow]]
+        if not res.comm_ok or not all(v.good for v in flows):
+            raise SessionError(f"tank test: bad flow reading ({'; '.join(res.failures) or 'quality'})")
+        ph = res.values[b.ph]
+        rec.t_s.append(tick.t)
+        rec.ph.append(ph.value if ph.good else math.nan)
+        rec.acid_flow.append(flows[0].value)
+        rec.base_flow.append(flows[1].value)
+        failures = io.write({**outputs, **clock.step_outputs()})
+        clock.after_write(not failures)
+        if failures:
+            raise SessionError(f"tank test: output write failed ({'; '.join(failures)})")
+    return rec
 
 
 def _relay(
