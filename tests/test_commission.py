@@ -13,6 +13,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from phplc.config import Config, load_config
@@ -25,6 +26,7 @@ from phplc.tools.commission import (
     check_tuned,
     derive,
     feedforward_share,
+    fit_tank_volume,
     read_lab_curve,
     relative_name,
     tuned_data,
@@ -35,7 +37,7 @@ from plant_emulator.devices.server import ThreadedEmulator
 from .conftest import EMULATOR_TOML, ROOT, EmulatorFactory, controller_config
 
 PILOT_CURVE = ROOT / "docs" / "plants" / "lab-titration-pilot.csv"
-FOUND = {"acid_valve_cmd": 31.5, "base_valve_cmd": 44.25}  # where the tests leave the valves before commissioning
+FOUND = {"acid_valve_cmd": 25.5, "base_valve_cmd": 50.25}  # near the neutral share, where the tests leave them
 
 
 def relays() -> dict[str, UltimatePoint]:
@@ -75,6 +77,51 @@ def test_derivation_from_curve_relays_and_cells(tmp_path: Path) -> None:
     bare = {s.key: s for s in derive(cfg, lab, "lab.csv", None, None)}
     assert bare["strategy.hybrid.initial_base_share"].value == pytest.approx(lab.curve.equivalence_share, rel=1e-6)
     assert not any(k.startswith("flow_loops") or k.endswith("proportional_gain") for k in bare)
+
+
+Record = tuple[list[float], list[float], list[float], list[float]]
+
+
+def tank_record(volume: float, s0: float, seconds: float, noise_ph: float, seed: int) -> Record:
+    """A stirred tank of ``volume`` L fed at a base share stepping 0.66 → 0.68 at 100 s, 0.75 L/min, read through the
+    pilot's lab curve with white pH noise (the fit's own model, exactly integrated at 0.1 s)."""
+    rng = np.random.default_rng(seed)
+    curve = read_lab_curve(PILOT_CURVE, 100.0, controller_config(5020, Path("."))).curve
+    t, ph, qa, qb = [], [], [], []
+    s = s0
+    for k in range(round(seconds / 0.1)):
+        share = 0.66 if k * 0.1 < 100.0 else 0.68
+        t.append(k * 0.1)
+        ph.append(curve.ph_at(s) + noise_ph * rng.standard_normal())
+        qa.append(0.75 * (1 - share))
+        qb.append(0.75 * share)
+        s = share + (s - share) * math.exp(-0.75 * (0.1 / 60.0) / volume)
+    return t, ph, qa, qb
+
+
+@pytest.mark.parametrize("volume", [0.8, 2.5, 6.0])
+def test_tank_test_fits_the_volume(volume: float) -> None:
+    curve = read_lab_curve(PILOT_CURVE, 100.0, controller_config(5020, Path("."))).curve
+    fit = fit_tank_volume(*tank_record(volume, 0.62, 600.0, 0.02, 1), curve, 60.0)
+    assert fit is not None and fit.ok
+    assert fit.volume == pytest.approx(volume, rel=0.03)
+    assert fit.initial_share == pytest.approx(0.62, abs=2e-3)
+
+
+def test_a_tank_test_that_says_nothing_keeps_the_configured_volume(tmp_path: Path) -> None:
+    cfg = controller_config(5020, tmp_path)
+    lab = read_lab_curve(PILOT_CURVE, 100.0, cfg)
+    t, ph, qa, qb = tank_record(2.5, 0.66, 60.0, 0.05, 2)  # settled at its share: nothing moves but the noise
+    fit = fit_tank_volume(t, ph, qa, qb, lab.curve, 60.0)
+    assert fit is not None and not fit.ok
+    got = {s.key: s for s in derive(cfg, lab, "lab.csv", relays(), None, fit)}  # type: ignore[arg-type]
+    assert "strategy.model.tank_volume" not in got
+    assert "standard error" in got["strategy.hybrid.proportional_gain"].why
+    good = fit_tank_volume(*tank_record(5.0, 0.62, 600.0, 0.02, 3), lab.curve, 60.0)
+    got = {s.key: s for s in derive(cfg, lab, "lab.csv", relays(), None, good)}  # type: ignore[arg-type]
+    assert got["strategy.model.tank_volume"].value == pytest.approx(5.0, rel=0.03)
+    tau = got["strategy.model.tank_volume"].value / 0.75 * 60.0  # the gain follows the measured tank, not 2.5 L
+    assert got["strategy.hybrid.proportional_gain"].value == pytest.approx(0.2 * 2 * math.pi / 35.0 * tau, rel=1e-3)
 
 
 def test_a_curve_that_misses_the_setpoint_limits_is_refused(tmp_path: Path) -> None:
@@ -147,6 +194,7 @@ def commission(config: Path, *args: str, timeout_s: float = 120.0) -> subprocess
 def base_file(tmp_path: Path, port: int) -> Path:
     path = tmp_path / "base.toml"
     text = EMULATOR_TOML.read_text().replace("port = 5020", f"port = {port}")
+    text = text.replace("timeout_s = 0.5 ", "timeout_s = 2.0 ")  # a loaded test machine, not the method under test
     path.write_text(text.replace('directory = "logs"', f'directory = "{tmp_path / "logs"}"'))
     return path
 
@@ -185,6 +233,8 @@ def test_commission_writes_a_config_that_loads_and_runs(make_emulator: EmulatorF
     assert keys["flow_loops.acid.kp"]["value"] == pytest.approx(ku / 2.2, rel=1e-3)
     assert f"Ku {ku:.3g}, Pu {pu:.3g} s" in keys["flow_loops.acid.kp"]["why"]
     assert doc["valves_found"] == [FOUND["acid_valve_cmd"], FOUND["base_valve_cmd"]]
+    assert keys["strategy.model.tank_volume"]["value"] == pytest.approx(2.5, rel=0.05)  # the emulator's mixer
+    assert "tank test" in keys["strategy.model.tank_volume"]["why"]
     text = out.read_text()
     assert_commented(text, list(keys))
     tuned = load_config(out)

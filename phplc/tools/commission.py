@@ -122,20 +122,26 @@ def feedforward_share(cfg: Config, acid_kappa: float, base_kappa: float) -> floa
 @dataclass(frozen=True, slots=True)
 class TankFit:
     """The mixer's volume from the tank test: V (flow-tag volume units), the tank's base share at the start of the
-    record, the rms misfit in share, how many readings, and the span of share they covered."""
+    record, the rms misfit in share, how many readings, the span of share they covered, and V's relative standard
+    error (from the misfit's curvature in V, with one independent reading per ``CORRELATION_S``)."""
 
     volume: float
     initial_share: float
     rms: float
     samples: int
     span: float
+    rel_error: float
 
     @property
     def ok(self) -> bool:
-        """The record says something: it moved by ten times the misfit (else the volume is a guess)."""
-        return self.samples >= 20 and self.span >= 10.0 * self.rms and math.isfinite(self.volume)
+        """The record pins the volume down to ``MAX_REL_ERROR`` (else it is a guess, and the config's is kept)."""
+        return self.samples >= 20 and math.isfinite(self.volume) and self.rel_error <= MAX_REL_ERROR
 
 
+#: The misfit's correlation time: the electrode's and the meters' damping make neighbouring readings one reading.
+CORRELATION_S = 10.0
+#: The largest relative standard error of a volume the tuned config takes.
+MAX_REL_ERROR = 0.05
 #: Bounds of the volume search, as the residence time V/F at the record's mean flow: 1 s to 10 h.
 TANK_TIME_BOUNDS_S = (1.0, 36000.0)
 
@@ -197,6 +203,10 @@ def fit_tank_volume(
             fd = residual(math.exp(d))[0]
     volume = math.exp(0.5 * (a + b))
     ss, s0 = residual(volume)
+    h = 0.05  # the curvature of the misfit in V: its standard error, readings thinned to one per CORRELATION_S
+    curv = (residual(volume * (1 + h))[0] + residual(volume * (1 - h))[0] - 2.0 * ss) / (h * volume) ** 2
+    n_eff = max(2.0, (t_s[use[-1]] - t_s[use[0]]) / CORRELATION_S)
+    rel_error = math.sqrt(2.0 * ss / len(use) / curv * len(use) / n_eff) / volume if curv > 0.0 else math.inf
     at_bound = (
         min(
             abs(math.log(volume) - x)
@@ -205,7 +215,7 @@ def fit_tank_volume(
         < 1e-3
     )
     span = max(meas[i] for i in use) - min(meas[i] for i in use)
-    return TankFit(math.nan if at_bound else volume, s0, math.sqrt(ss / len(use)), len(use), span)
+    return TankFit(math.nan if at_bound else volume, s0, math.sqrt(ss / len(use)), len(use), span, rel_error)
 
 
 def tank_time_s(cfg: Config, volume: float | None = None) -> float:
@@ -302,7 +312,8 @@ def derive(
                 ("strategy", "model", "tank_volume"),
                 volume,
                 f"tank test: the share's return after the relay tests (V·ds/dt = F_base − s·F on the curve's axis, "
-                f"{tank.samples} readings over a share span {tank.span:.3g}, rms misfit {tank.rms:.2g})",
+                f"{tank.samples} readings over a share span {tank.span:.3g}, rms misfit {tank.rms:.2g}, standard "
+                f"error {100 * tank.rel_error:.2g} %)",
             )
         )
         tau = tank_time_s(cfg, volume)
@@ -310,7 +321,10 @@ def derive(
     else:
         tau = tank_time_s(cfg)
         told = (
-            "no tank test" if tank is None else f"the tank test said nothing (span {tank.span:.2g}, rms {tank.rms:.2g})"
+            "no tank test"
+            if tank is None
+            else f"the tank test's {tank.volume:.3g} has a standard error {100 * tank.rel_error:.2g} % (span "
+            f"{tank.span:.2g}, rms {tank.rms:.2g})"
         )
         tau_why = f"τ = V/F = {m.tank_volume:g}/{h.total_flow:g} = {tau:.0f} s (strategy.model.tank_volume: {told})"
     if ultimate:
