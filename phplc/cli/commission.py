@@ -128,13 +128,12 @@ def cmd_commission(args: argparse.Namespace) -> int:
         settings = derive(cfg, lab, relative_name(lab.path, out), session.ultimate() or None, session.cells, tank)
         text, expected = render(cfg, args, lab, settings, session)
         check_tuned(text, out, expected)
-    except (CommissionError, ConfigError) as exc:
-        problems = exc.problems if isinstance(exc, CommissionError | ConfigError) else [str(exc)]
-        for p in problems:
+    except (CommissionError, ConfigError) as exc:  # the valves are back already: only the file is not written
+        for p in exc.problems:
             print(f"phplc commission: {p}", file=sys.stderr)
         return 2
     out.write_text(text, encoding="utf-8")
-    print(json.dumps(to_json(settings, session, out), indent=2) if args.json else table(settings, session, out))
+    print(json.dumps(to_json(settings, session, out), indent=2) if args.json else table(settings, out))
     return 0
 
 
@@ -161,7 +160,8 @@ def render(
     return render_toml(data, comments, header), data
 
 
-def table(settings: list[Setting], session: SessionResult, out: Path) -> str:
+def table(settings: list[Setting], out: Path) -> str:
+    """The summary on stdout: each derived key, its value and what it came from."""
     width = max(len(s.key) for s in settings)
     lines = [f"{'key':{width}}  {'value':>12}  from", f"{'-' * width}  {'-' * 12}  ----"]
     for s in settings:
@@ -172,6 +172,7 @@ def table(settings: list[Setting], session: SessionResult, out: Path) -> str:
 
 
 def to_json(settings: list[Setting], session: SessionResult, out: Path) -> dict[str, Any]:
+    """``--json``: the derived values, the relay tests' results and what was found on the plant."""
     return {
         "out": str(out),
         "settings": [{"key": s.key, "value": s.value, "why": s.why} for s in settings],
