@@ -35,6 +35,7 @@ from phplc.tools.config_toml import render_toml
 from plant_emulator.devices.server import ThreadedEmulator
 
 from .conftest import EMULATOR_TOML, ROOT, EmulatorFactory, controller_config
+from .faultproxy import FaultProxy
 
 PILOT_CURVE = ROOT / "docs" / "plants" / "lab-titration-pilot.csv"
 FOUND = {"acid_valve_cmd": 25.5, "base_valve_cmd": 50.25}  # near the neutral share, where the tests leave them
@@ -371,6 +372,33 @@ def test_sigint_in_realtime_puts_the_valves_back(make_emulator: EmulatorFactory,
     assert proc.returncode == 1, stderr
     assert "interrupted (valves put back)" in stderr and stdout == ""
     assert not out.exists()
+    assert_valves_where_found(emu)
+
+
+def test_a_relay_test_cut_by_the_link_is_repeated_once(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    emu = make_emulator(lockstep=True, seed=26)
+    set_valves(load_config(base_file(tmp_path, emu.port)))
+    with FaultProxy(emu.port) as proxy:
+        base = base_file(tmp_path, proxy.port)
+        out = tmp_path / "tuned.toml"
+        args = ["--config", str(base), "--titration", str(PILOT_CURVE), "--out", str(out), "--tank-test", "0"]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "phplc.cli", "commission", *args],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert proc.stderr is not None
+        deadline = time.monotonic() + 60
+        seen: list[str] = []
+        while not any("acid loop: cycle 2 done" in line for line in seen):
+            assert proc.poll() is None and time.monotonic() < deadline, seen
+            seen.append(proc.stderr.readline())
+        proxy.drop()  # every connection reset mid-test
+        stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-3000:]
+    assert "the test is repeated once" in stderr and "written:" in stdout
     assert_valves_where_found(emu)
 
 

@@ -45,9 +45,10 @@ from .relay_analysis import (
 class AutotuneError(RuntimeError):
     """The experiment was aborted or gave no result; the valves were (``safe_outputs_written``) left safe."""
 
-    def __init__(self, message: str) -> None:
+    def __init__(self, message: str, *, comm: bool = False) -> None:
         super().__init__(message)
         self.safe_outputs_written: bool | None = None
+        self.comm = comm  # aborted by a failed read or write (the link), not by the loop: worth a repeat
 
 
 @dataclass(frozen=True, slots=True)
@@ -295,14 +296,14 @@ def _experiment(
         tv = res.values[flow_tag]
         if not res.comm_ok or not tv.good:
             why = "; ".join(res.failures) or f"{flow_tag} quality {tv.quality.value}"
-            raise AutotuneError(f"aborted at t = {tick.t:.1f} s: bad flow reading ({why})")
+            raise AutotuneError(f"aborted at t = {tick.t:.1f} s: bad flow reading ({why})", comm=not res.comm_ok)
         return tick.t, 100.0 * tv.value / flow_range
 
     def write(u: float) -> None:
         failures = io.write({valve_tag: u, held_tag: hold, **clock.step_outputs()})
         clock.after_write(not failures)
         if failures:
-            raise AutotuneError(f"aborted: output write failed ({'; '.join(failures)})")
+            raise AutotuneError(f"aborted: output write failed ({'; '.join(failures)})", comm=True)
 
     clock.start()
     # Settle at the bias.

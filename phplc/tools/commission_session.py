@@ -223,6 +223,13 @@ def _relay(
         rule="tl-pid",
         connect_wait_s=o.connect_wait_s,
     )
+    try:
+        return run_autotune(cfg, settings, stop=stop, progress=say)
+    except AutotuneError as exc:
+        if not exc.comm or stop.is_set():
+            raise
+        # One lost request (a loaded host, a busy PLC) spoils a test but says nothing of the loop: once more.
+        say(f"{loop} loop: {exc}; the test is repeated once")
     return run_autotune(cfg, settings, stop=stop, progress=say)
 
 
