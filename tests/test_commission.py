@@ -78,6 +78,15 @@ def test_derivation_from_curve_relays_and_cells(tmp_path: Path) -> None:
     bare = {s.key: s for s in derive(cfg, lab, "lab.csv", None, None)}
     assert bare["strategy.hybrid.initial_base_share"].value == pytest.approx(lab.curve.equivalence_share, rel=1e-6)
     assert not any(k.startswith("flow_loops") or k.endswith("proportional_gain") for k in bare)
+    # With the feedforward on, a share the cells cannot give (not read, or outside the limits) switches it off:
+    # its share is the reference the curve is shifted from.
+    assert (
+        bare["strategy.feedforward.enabled"].value is False and "not read" in bare["strategy.feedforward.enabled"].why
+    )
+    weak = {s.key: s for s in derive(cfg, lab, "lab.csv", None, (0.9, 11.5))}  # a weak acid's feed cell
+    assert feedforward_share(cfg, 0.9, 11.5) < cfg.strategy.hybrid.share_min
+    assert weak["strategy.feedforward.enabled"].value is False
+    assert "strategy.feedforward.enabled" not in got
 
 
 Record = tuple[list[float], list[float], list[float], list[float]]

@@ -284,9 +284,19 @@ def derive(
     else:
         ref = curve.equivalence_share
         why = "the curve's equivalence point (its steepest), the lab feeds' stoichiometric share"
-        if cfg.strategy.feedforward.enabled:
-            why += f" (feed cells gave no usable share: {s_ff:.4g})"
     out.append(Setting(("strategy", "hybrid", "initial_base_share"), _round(ref, 7), why))
+    if cfg.strategy.feedforward.enabled and ref != s_ff:
+        # The feedforward's share is the reference the curve is shifted from: without one it would shift the
+        # curve by the whole difference between its share and the curve's equivalence point.
+        read = "not read" if cells is None else f"{cells[0]:.4g} / {cells[1]:.4g} mS/cm give a share {s_ff:.4g}"
+        out.append(
+            Setting(
+                ("strategy", "feedforward", "enabled"),
+                False,
+                f"the feed cells gave no usable share ({read}, limits {h.share_min:g}–{h.share_max:g}): the "
+                "feedforward's share is the curve's reference",
+            )
+        )
     if not h.share_min < ref < h.share_max:
         raise CommissionError([f"the reference share {ref:.4f} is outside the share limits"])
     out.append(
