@@ -267,7 +267,15 @@ def test_commission_writes_a_config_that_loads_and_runs(make_emulator: EmulatorF
         timeout=120,
     )
     assert run.returncode == 0, run.stderr[-3000:]
-    assert list((tmp_path / "logs").glob("*.mcap"))
+    (log,) = (tmp_path / "logs").glob("*.mcap")
+    verify = subprocess.run(
+        [sys.executable, "-m", "phplc.cli", "replay", str(log), "--verify"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert verify.returncode == 0, verify.stdout[-2000:] + verify.stderr[-2000:]  # the log carries the curve
 
 
 def test_no_relay_keeps_the_base_flow_loops(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
