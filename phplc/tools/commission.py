@@ -261,12 +261,19 @@ def derive(
     span = f"{len(lab.points)} points, pH {lab.points[0][1]:g}–{lab.points[-1][1]:g} on {v:g} ml"
     out.append(Setting(("strategy", "characterizer", "titration"), titration, f"lab titration: {span}"))
     out.append(Setting(("strategy", "characterizer", "sample_ml"), v, "the lab sample's volume (--sample-ml)"))
-    lo, hi = curve.share_at(sp.min), curve.share_at(sp.max)
-    if not h.share_min < lo < hi < h.share_max:
+    # The setpoints the config asks for must be reachable within the share limits; the operator's limits need not
+    # be (a setpoint at pH 2 on an effluent of pH 1.9 asks for almost no base: the share holds at its limit).
+    wanted = sorted({sp.value, *(st.ph for st in sp.schedule), *((sp.square.low, sp.square.high) if sp.square else ())})
+    off = [
+        f"{ph:g} (share {curve.share_at(ph):.4f})"
+        for ph in wanted
+        if not h.share_min < curve.share_at(ph) < h.share_max
+    ]
+    if off:
         raise CommissionError(
             [
-                f"{lab.path}: the curve puts setpoint.min–max {sp.min:g}–{sp.max:g} at base shares {lo:.4f}–"
-                f"{hi:.4f}, outside strategy.hybrid.share_min–share_max {h.share_min:g}–{h.share_max:g}"
+                f"{lab.path}: the curve puts the setpoint(s) {', '.join(off)} outside strategy.hybrid.share_min–"
+                f"share_max {h.share_min:g}–{h.share_max:g}: the controller could not reach them"
             ]
         )
     s_sp, slope = curve.share_at(sp.value), curve.dshare_dph(sp.value)
