@@ -12,6 +12,7 @@ import sys
 import time
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -145,12 +146,12 @@ def test_a_curve_that_misses_the_setpoint_limits_is_refused(tmp_path: Path) -> N
 def test_only_the_setpoints_asked_for_must_be_reachable(tmp_path: Path) -> None:
     # The operator's limits 2–12 may lie beyond the share limits (pH 2 needs almost no base): no refusal for that;
     # a setpoint the config asks for that the share limits cannot reach is refused.
-    narrow = {"strategy": {"hybrid": {"share_min": 0.55, "share_max": 0.72}}}
-    cfg = controller_config(5020, tmp_path, **narrow)
+    narrow: dict[str, Any] = {"hybrid": {"share_min": 0.55, "share_max": 0.72}}
+    cfg = controller_config(5020, tmp_path, strategy=narrow)
     lab = read_lab_curve(PILOT_CURVE, 100.0, cfg)
     assert lab.curve.share_at(cfg.setpoint.min) < 0.55
     derive(cfg, lab, "lab.csv", None, None)
-    steps = controller_config(5020, tmp_path, setpoint={"schedule": [{"at_s": 10.0, "ph": 11.9}]}, **narrow)
+    steps = controller_config(5020, tmp_path, setpoint={"schedule": [{"at_s": 10.0, "ph": 11.9}]}, strategy=narrow)
     with pytest.raises(CommissionError, match=r"setpoint\(s\) 11\.9 \(share 0\.7\d+\) outside"):
         derive(steps, lab, "lab.csv", None, None)
 
