@@ -1,0 +1,398 @@
+"""The commissioning method: from a lab titration curve, the flow loops' ultimate points and a base config, the
+tuned values of a complete config, each with the measurement and the rule it came from (docs/commissioning.md).
+
+Pure functions: ``phplc.tools.commission_session`` takes the measurements on the plant, ``phplc.cli.commission``
+writes the file. Nothing here is fitted to one plant: every value is a rule applied to what was measured.
+
+* The characterizer is the lab curve (``[strategy.characterizer]``), so the characterized path works on the
+  curve's base-share axis, where the tank's mass balance is linear whatever the chemistry (McMillan, *Advanced pH
+  Measurement and Control*): the keys the sulfate–carbonate formula needed (the feeds' sulfate and CO2, the online
+  CO2 estimate) no longer enter, and the estimate is switched off (a curve already holds the buffer).
+* ``initial_base_share``, the share the curve is referenced to: with the conductivity feedforward on, the
+  stoichiometric share the feedforward computes from the feed cells at commissioning, when the lab sample was
+  drawn, so at zero error the share is the curve's at the setpoint; without it, the curve's equivalence point.
+* The flow loops: Tyreus–Luyben PID from each loop's relay test (Ku, Pu): Ziegler–Nichols' quarter decay rings the
+  flows, and each ring carries the pH through the steep part of the curve.
+* ``proportional_gain``: on the share axis the characterized path is a proportional loop around the tank's mixing
+  lag τ = V/F (first order) and the flow loops. It is set so the loop's crossover K/τ sits at a fixed fraction
+  ``CROSSOVER_FRACTION`` of the slower flow loop's ultimate frequency 2π/Pu, the lag chain the share must pass.
+* ``trim_slope_ph``: the operating setpoint, where the trim keeps its full speed (a load change is removed at the
+  curve's slope there) and below which a flatter stretch of the curve slows it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from ..config import Config, parse_config
+from ..control.curve import TitrationCurve
+from ..control.feedforward import kohlrausch_concentration
+from ..control.pid import tyreus_luyben
+from ..strategy_config import CharacterizerConfig, read_titration_csv
+
+LoopName = Literal["acid", "base"]
+Path_ = tuple[str, ...]
+
+#: The characterized path's crossover K/τ as a fraction of the slower flow loop's ultimate frequency 2π/Pu. The
+#: share passes through the flow loops, whose closed-loop phase lag reaches 90° well below ω_u; at 0.2 ω_u the
+#: tank's integrating-like lag plus the flow loops' keep a phase margin of about 50°. (The pilot's hand-tuned
+#: proportional_gain 8 sits at 0.21: the rule does not move it.)
+CROSSOVER_FRACTION = 0.2
+#: Bounds of the derived proportional gain: below 1 the path is slower than the tank alone; above 30 the share
+#: follows the pH meter's noise through the steep part of any curve.
+GAIN_LIMITS = (1.0, 30.0)
+
+
+class CommissionError(ValueError):
+    """The inputs cannot be commissioned (a bad curve, one that misses the setpoint range); ``problems``: each."""
+
+    def __init__(self, problems: Iterable[str]) -> None:
+        self.problems = list(problems)
+        super().__init__("; ".join(self.problems))
+
+
+@dataclass(frozen=True, slots=True)
+class UltimatePoint:
+    """A flow loop's relay test: the ultimate gain (% valve per % flow) and period, as measured."""
+
+    loop: LoopName
+    ku: float
+    pu_s: float
+    amplitude_pct: float
+    relay_amplitude_pct: float
+    cycles: int
+
+
+@dataclass(frozen=True, slots=True)
+class LabCurve:
+    """The lab titration as read: its points (base_ml, pH), the sample it was taken on, the file, the curve."""
+
+    path: Path
+    sample_ml: float
+    points: tuple[tuple[float, float], ...]
+    curve: TitrationCurve
+
+
+@dataclass(frozen=True, slots=True)
+class Setting:
+    """One derived value: its key path in the config, the value and the comment saying what was measured."""
+
+    path: Path_
+    value: Any
+    why: str
+
+    @property
+    def key(self) -> str:
+        return ".".join(self.path)
+
+
+def read_lab_curve(path: Path, sample_ml: float, cfg: Config) -> LabCurve:
+    """The curve from the CSV (the characterizer's own reader and checks); CommissionError with each ``FILE:LINE``
+    problem, or if its pH range does not cover the setpoint limits."""
+    if not (math.isfinite(sample_ml) and sample_ml > 0.0):
+        raise CommissionError([f"--sample-ml: must be a positive volume, got {sample_ml:g}"])
+    points, problems = read_titration_csv(path)
+    if problems:
+        raise CommissionError(problems)
+    ch = CharacterizerConfig(titration=str(path), sample_ml=sample_ml, points=points)
+    sp = cfg.setpoint
+    problems = ch.setpoint_problems(sp.min, sp.max)
+    if problems:
+        raise CommissionError(problems)
+    curve = ch.to_params()
+    assert curve is not None
+    return LabCurve(path, sample_ml, tuple(points), curve)
+
+
+def feedforward_share(cfg: Config, acid_kappa: float, base_kappa: float) -> float:
+    """The stoichiometric share the feedforward computes from these cell readings (its static value); NaN: none."""
+    ff = cfg.strategy.feedforward.to_params()
+    c1 = kohlrausch_concentration(ff.acid_cell, acid_kappa)
+    c2 = kohlrausch_concentration(ff.base_cell, base_kappa)
+    if not (math.isfinite(c1) and math.isfinite(c2)) or 2.0 * c1 + c2 <= 0.0:
+        return math.nan
+    return 2.0 * c1 / (2.0 * c1 + c2)
+
+
+@dataclass(frozen=True, slots=True)
+class TankFit:
+    """The mixer's volume from the tank test: V (flow-tag volume units), the tank's base share at the start of the
+    record, the rms misfit in share, how many readings, the span of share they covered, and V's relative standard
+    error (from the misfit's curvature in V, with one independent reading per ``CORRELATION_S``)."""
+
+    volume: float
+    initial_share: float
+    rms: float
+    samples: int
+    span: float
+    rel_error: float
+
+    @property
+    def ok(self) -> bool:
+        """The record pins the volume down to ``MAX_REL_ERROR`` (else it is a guess, and the config's is kept)."""
+        return self.samples >= 20 and math.isfinite(self.volume) and self.rel_error <= MAX_REL_ERROR
+
+
+#: The misfit's correlation time: the electrode's and the meters' damping make neighbouring readings one reading.
+CORRELATION_S = 10.0
+#: The largest relative standard error of a volume the tuned config takes.
+MAX_REL_ERROR = 0.05
+#: Bounds of the volume search, as the residence time V/F at the record's mean flow: 1 s to 10 h.
+TANK_TIME_BOUNDS_S = (1.0, 36000.0)
+
+
+def fit_tank_volume(
+    t_s: Sequence[float],
+    ph: Sequence[float],
+    acid_flow: Sequence[float],
+    base_flow: Sequence[float],
+    curve: TitrationCurve,
+    flow_time_unit_s: float,
+) -> TankFit | None:
+    """The tank's volume from its return to the valves' commands after the relay tests, on the lab curve's axis.
+
+    With the curve, a reading's pH is the tank's base share s = curve.share_at(pH), and a stirred tank mixes
+    linearly in s: V·ds/dt = F_base − s·(F_acid + F_base) with the measured flows, whatever the chemistry. For a
+    trial V the record's s(t) is s(0)·Φ(t) + r(t) (Φ the decay, r the response to the flows), so the best s(0) is
+    a linear least-squares fit and V a one-dimensional search (golden section on log V). Readings outside the
+    curve's pH range are not used (the share there is extrapolation). None: too few usable readings.
+    """
+    n = len(t_s)
+    if n < 3 or not (len(ph) == len(acid_flow) == len(base_flow) == n):
+        return None
+    lo_ph, hi_ph = curve.phs[0], curve.phs[-1]
+    meas = [curve.share_at(p) if lo_ph <= p <= hi_ph else math.nan for p in ph]
+    use = [i for i in range(n) if math.isfinite(meas[i])]
+    q = [max(a + b, 0.0) for a, b in zip(acid_flow, base_flow, strict=True)]
+    mean_q = sum(q) / n
+    if len(use) < 3 or mean_q <= 0.0:
+        return None
+
+    def residual(volume: float) -> tuple[float, float]:
+        """(sum of squares, s(0)) for this volume: Φ and r by exact steps of the linear ODE between readings."""
+        phi, r = [1.0] * n, [0.0] * n
+        for k in range(1, n):
+            dt = (t_s[k] - t_s[k - 1]) / flow_time_unit_s
+            qk, bk = q[k - 1], base_flow[k - 1]
+            decay = math.exp(-qk * dt / volume)
+            target = bk / qk if qk > 0.0 else r[k - 1]
+            phi[k] = phi[k - 1] * decay
+            r[k] = r[k - 1] * decay + target * (1.0 - decay)
+        sxx = sum(phi[i] * phi[i] for i in use)
+        s0 = sum(phi[i] * (meas[i] - r[i]) for i in use) / sxx
+        return sum((s0 * phi[i] + r[i] - meas[i]) ** 2 for i in use), s0
+
+    to_v = mean_q / flow_time_unit_s  # V = τ·F
+    a, b = math.log(TANK_TIME_BOUNDS_S[0] * to_v), math.log(TANK_TIME_BOUNDS_S[1] * to_v)
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = residual(math.exp(c))[0], residual(math.exp(d))[0]
+    for _ in range(80):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = residual(math.exp(c))[0]
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = residual(math.exp(d))[0]
+    volume = math.exp(0.5 * (a + b))
+    ss, s0 = residual(volume)
+    h = 0.05  # the curvature of the misfit in V: its standard error, readings thinned to one per CORRELATION_S
+    curv = (residual(volume * (1 + h))[0] + residual(volume * (1 - h))[0] - 2.0 * ss) / (h * volume) ** 2
+    n_eff = max(2.0, (t_s[use[-1]] - t_s[use[0]]) / CORRELATION_S)
+    rel_error = math.sqrt(2.0 * ss / len(use) / curv * len(use) / n_eff) / volume if curv > 0.0 else math.inf
+    at_bound = (
+        min(
+            abs(math.log(volume) - x)
+            for x in (math.log(TANK_TIME_BOUNDS_S[0] * to_v), math.log(TANK_TIME_BOUNDS_S[1] * to_v))
+        )
+        < 1e-3
+    )
+    span = max(meas[i] for i in use) - min(meas[i] for i in use)
+    return TankFit(math.nan if at_bound else volume, s0, math.sqrt(ss / len(use)), len(use), span, rel_error)
+
+
+def tank_time_s(cfg: Config, volume: float | None = None) -> float:
+    """τ = V/F: the mixer's volume (measured, or ``strategy.model.tank_volume``) over ``strategy.hybrid``'s total."""
+    m = cfg.strategy.model
+    return (m.tank_volume if volume is None else volume) / cfg.strategy.hybrid.total_flow * m.flow_time_unit_s
+
+
+def proportional_gain(tau_s: float, pu_s: float) -> tuple[float, float]:
+    """(K, K before the bounds): crossover K/τ at ``CROSSOVER_FRACTION`` of 2π/Pu."""
+    k = CROSSOVER_FRACTION * 2.0 * math.pi / pu_s * tau_s
+    return min(max(k, GAIN_LIMITS[0]), GAIN_LIMITS[1]), k
+
+
+def flow_loop_settings(up: UltimatePoint) -> list[Setting]:
+    """Tyreus–Luyben PID gains from the relay test (derivative filter and limits stay the base config's)."""
+    g = tyreus_luyben(up.ku, up.pu_s, "PID")
+    what = f"relay test: Ku {up.ku:.3g}, Pu {up.pu_s:.3g} s ({up.cycles} cycles, a {up.amplitude_pct:.3g} %)"
+    loop = ("flow_loops", up.loop)
+    return [
+        Setting((*loop, "kp"), _round(g.kp), f"{what} → Tyreus–Luyben Kc = Ku/2.2"),
+        Setting((*loop, "ki"), _round(g.ki), f"Tyreus–Luyben Ki = Kc/Ti, Ti = 2.2·Pu = {2.2 * up.pu_s:.3g} s"),
+        Setting((*loop, "kd"), _round(g.kd), f"Tyreus–Luyben Kd = Kc·Td, Td = Pu/6.3 = {up.pu_s / 6.3:.3g} s"),
+    ]
+
+
+def derive(
+    cfg: Config,
+    lab: LabCurve,
+    titration: str,
+    ultimate: Mapping[LoopName, UltimatePoint] | None,
+    cells: tuple[float, float] | None,
+    tank: TankFit | None = None,
+) -> list[Setting]:
+    """Every derived value of the tuned config, from the base ``cfg``, the ``lab`` curve (``titration``: its name
+    as the tuned config refers to it), the relay tests (None: ``--no-relay``, the base config's flow loops) and the
+    feed cells' mean readings (acid, base) at commissioning (None: not read) and the tank test (None: not run;
+    one that says nothing, ``not tank.ok``, leaves ``strategy.model.tank_volume`` as it was). CommissionError when
+    the curve's shares over the setpoint range fall outside the share limits."""
+    h, sp, curve = cfg.strategy.hybrid, cfg.setpoint, lab.curve
+    out: list[Setting] = []
+    v = lab.sample_ml
+    span = f"{len(lab.points)} points, pH {lab.points[0][1]:g}–{lab.points[-1][1]:g} on {v:g} ml"
+    out.append(Setting(("strategy", "characterizer", "titration"), titration, f"lab titration: {span}"))
+    out.append(Setting(("strategy", "characterizer", "sample_ml"), v, "the lab sample's volume (--sample-ml)"))
+    # The setpoints the config asks for must be reachable within the share limits; the operator's limits need not
+    # be (a setpoint at pH 2 on an effluent of pH 1.9 asks for almost no base: the share holds at its limit).
+    wanted = sorted({sp.value, *(st.ph for st in sp.schedule), *((sp.square.low, sp.square.high) if sp.square else ())})
+    off = [
+        f"{ph:g} (share {curve.share_at(ph):.4f})"
+        for ph in wanted
+        if not h.share_min < curve.share_at(ph) < h.share_max
+    ]
+    if off:
+        raise CommissionError(
+            [
+                f"{lab.path}: the curve puts the setpoint(s) {', '.join(off)} outside strategy.hybrid.share_min–"
+                f"share_max {h.share_min:g}–{h.share_max:g}: the controller could not reach them"
+            ]
+        )
+    s_sp, slope = curve.share_at(sp.value), curve.dshare_dph(sp.value)
+    at_sp = f"curve at the setpoint {sp.value:g}: share {s_sp:.5f}, d share/d pH {slope:.3g}"
+    ff = cfg.strategy.feedforward.enabled and cells is not None
+    s_ff = feedforward_share(cfg, *cells) if cells is not None else math.nan
+    if ff and cells is not None and h.share_min < s_ff < h.share_max:
+        ref, why = (
+            s_ff,
+            (
+                f"feedforward's stoichiometric share from the feed cells at commissioning ({cells[0]:.4g} / "
+                f"{cells[1]:.4g} mS/cm): the curve's share {s_sp:.5f} is then the one asked at the setpoint"
+            ),
+        )
+    else:
+        ref = curve.equivalence_share
+        why = "the curve's equivalence point (its steepest), the lab feeds' stoichiometric share"
+    out.append(Setting(("strategy", "hybrid", "initial_base_share"), _round(ref, 7), why))
+    if cfg.strategy.feedforward.enabled and ref != s_ff:
+        # The feedforward's share is the reference the curve is shifted from: without one it would shift the
+        # curve by the whole difference between its share and the curve's equivalence point.
+        read = "not read" if cells is None else f"{cells[0]:.4g} / {cells[1]:.4g} mS/cm give a share {s_ff:.4g}"
+        out.append(
+            Setting(
+                ("strategy", "feedforward", "enabled"),
+                False,
+                f"the feed cells gave no usable share ({read}, limits {h.share_min:g}–{h.share_max:g}): the "
+                "feedforward's share is the curve's reference",
+            )
+        )
+    if not h.share_min < ref < h.share_max:
+        raise CommissionError([f"the reference share {ref:.4f} is outside the share limits"])
+    out.append(
+        Setting(
+            ("strategy", "hybrid", "trim_slope_ph"),
+            sp.value,
+            f"the operating setpoint: the trim's full speed at its slope ({at_sp})",
+        )
+    )
+    if cfg.strategy.buffer_estimation.enabled:
+        out.append(
+            Setting(
+                ("strategy", "buffer_estimation", "enabled"),
+                False,
+                "the online CO2 estimate corrects the formula's carbonate term; the lab curve holds the buffer",
+            )
+        )
+    m = cfg.strategy.model
+    if tank is not None and tank.ok:
+        volume = _round(tank.volume, 3)
+        out.append(
+            Setting(
+                ("strategy", "model", "tank_volume"),
+                volume,
+                f"tank test: the share's return after the relay tests (V·ds/dt = F_base − s·F on the curve's axis, "
+                f"{tank.samples} readings over a share span {tank.span:.3g}, rms misfit {tank.rms:.2g}, standard "
+                f"error {100 * tank.rel_error:.2g} %)",
+            )
+        )
+        tau = tank_time_s(cfg, volume)
+        tau_why = f"τ = V/F = {volume:g}/{h.total_flow:g} = {tau:.0f} s (V from the tank test)"
+    else:
+        tau = tank_time_s(cfg)
+        told = (
+            "no tank test"
+            if tank is None
+            else f"the tank test's {tank.volume:.3g} has a standard error {100 * tank.rel_error:.2g} % (span "
+            f"{tank.span:.2g}, rms {tank.rms:.2g})"
+        )
+        tau_why = f"τ = V/F = {m.tank_volume:g}/{h.total_flow:g} = {tau:.0f} s (strategy.model.tank_volume: {told})"
+    if ultimate:
+        for loop in ("acid", "base"):
+            if loop in ultimate:
+                out += flow_loop_settings(ultimate[loop])
+        pu = max(u.pu_s for u in ultimate.values())
+        k, raw = proportional_gain(tau, pu)
+        clipped = "" if k == raw else f", {raw:.3g} held to {GAIN_LIMITS[0]:g}–{GAIN_LIMITS[1]:g}"
+        out.append(
+            Setting(
+                ("strategy", "hybrid", "proportional_gain"),
+                _round(k, 3),
+                f"crossover K/τ at {CROSSOVER_FRACTION:g}·2π/Pu, slower flow loop Pu {pu:.3g} s, {tau_why}{clipped}",
+            )
+        )
+    return out
+
+
+def _round(x: float, digits: int = 4) -> float:
+    """``digits`` significant figures: a tuned value is no more precise than the measurement behind it."""
+    if x == 0.0 or not math.isfinite(x):
+        return x
+    return round(x, digits - 1 - math.floor(math.log10(abs(x))))
+
+
+def relative_name(target: Path, out: Path) -> str:
+    """``target`` as the tuned config names it: relative to the config's directory (posix separators)."""
+    return Path(os.path.relpath(target.resolve(), out.resolve().parent)).as_posix()
+
+
+def tuned_data(cfg: Config, settings: Iterable[Setting]) -> dict[str, Any]:
+    """The base config's data with the derived values set; the curve's points left for loading to read."""
+    data = cfg.model_dump(mode="json")
+    for s in settings:
+        node = data
+        for k in s.path[:-1]:
+            node = node[k]
+        node[s.path[-1]] = s.value
+    data["strategy"]["characterizer"]["points"] = None
+    return data
+
+
+def check_tuned(text: str, out: Path, expected: Mapping[str, Any]) -> Config:
+    """Load the rendered file as ``phplc`` would (from ``out``'s directory) and check it is ``expected``."""
+    import tomllib
+
+    cfg = parse_config(tomllib.loads(text), str(out), out.resolve().parent)
+    got = cfg.model_dump(mode="json")
+    got["strategy"]["characterizer"]["points"] = None
+    if got != expected:
+        diff = sorted(k for k in expected if got.get(k) != expected[k])
+        raise CommissionError([f"internal: the rendered config does not reload as derived (sections {diff})"])
+    return cfg
