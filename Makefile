@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup lock test-newest run test test-fast lint typecheck check bench bench-smoke setup-live-client ph7-study control-study hold-study feed-step-bound questions-study commissioned experiments clean
+.PHONY: setup lock test-newest run test test-fast lint typecheck check bench bench-smoke setup-live-client ph7-study control-study hold-study feed-step-bound step-bound questions-study commissioned experiments clean
 
 # Everything from the hashed lock (requirements.lock: pip itself, the build backend, every runtime and dev
 # dependency, exact versions), then the project alone with --no-deps: nothing is resolved on a new box.
@@ -101,6 +101,11 @@ hold-study: $(STAMP)
 ## (an oracle driving the valves to their stops): bench/feed-step-bound.json.
 feed-step-bound: $(STAMP)
 	$(BIN)/python bench/feed_step_bound.py
+
+## What each commissioning plant allows on experiment 1 (an oracle at the valves' stops; the hold against the
+## valves' and meters' resolution as base share): bench/step-bound.json.
+step-bound: $(STAMP)
+	$(BIN)/python bench/step_bound.py
 
 ## The control issue's three questions (feedforward against the oracle, valve travel against fuzzy-only, and what
 ## half the flow loops' gains cost), each scenario of bench/studies/ on one seed: bench/questions-study.json.

@@ -5,8 +5,9 @@ For each plant (the pilot and the three plants written for issue 21, config/plan
 three commissionings: from the plant's own lab record (docs/plants/lab-titration-<plant>.csv), and from the record of
 a sample of another batch whose acid was 20 % stronger or 20 % weaker than the plant's feed
 (``plant-emulator titrate --lab --set acid_line.feed_concentration_mol_l=…``, written to config/commissioned/lab/).
-Nothing else is given: the base config is config/emulator.toml (the I/O, the valves' compensation, the safety
-limits), every chemistry-dependent value comes from the curve and the relay tests. The emulator listens on a port
+The plant is running when commissioned (settled at pH 7 with 0.75 L/min in all). Nothing else is given: the base
+config is config/emulator.toml (the I/O, the valves' compensation, the safety limits), every chemistry-dependent
+value comes from the curve, the relay tests and the tank test. The emulator listens on a port
 the OS picks; the written config names the base config's port again (the port the config's users run it on).
 
 Then ``make experiments`` runs the commissioned set (config/experiments/commissioned/) on these configs.

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from phplc.config import Config, load_config
+from phplc.config import Config, load_config, parse_config
 from phplc.control.pid import tyreus_luyben
 from phplc.io.modbus import TagIO
 from phplc.tools.commission import (
@@ -135,12 +135,22 @@ def test_a_tank_test_that_says_nothing_keeps_the_configured_volume(tmp_path: Pat
     assert got["strategy.hybrid.proportional_gain"].value == pytest.approx(0.2 * 2 * math.pi / 35.0 * tau, rel=1e-3)
 
 
-def test_a_curve_that_misses_the_setpoint_limits_is_refused(tmp_path: Path) -> None:
+def test_a_curve_that_misses_a_setpoint_is_refused_and_limits_beyond_it_are_narrowed(tmp_path: Path) -> None:
     lines = PILOT_CURVE.read_text().splitlines()
     short = tmp_path / "short.csv"
-    short.write_text("\n".join(ln for ln in lines if ln.startswith(("#", "base")) or float(ln.split(",")[1]) < 11.5))
-    with pytest.raises(CommissionError, match=r"short\.csv: the curve's pH 1\.2\d*–11\.\d+ does not cover"):
+    short.write_text("\n".join(ln for ln in lines if ln.startswith(("#", "base")) or float(ln.split(",")[1]) < 6.5))
+    with pytest.raises(CommissionError, match=r"short\.csv: the curve's pH 1\.2\d*–6\.\d+ does not cover the setpoint"):
         read_lab_curve(short, 100.0, controller_config(5020, tmp_path))
+    # Short of the limits 2–12 but covering the setpoint 7: read, and the tuned config's limits are the curve's.
+    short.write_text("\n".join(ln for ln in lines if ln.startswith(("#", "base")) or float(ln.split(",")[1]) < 11.5))
+    cfg = controller_config(5020, tmp_path)
+    lab = read_lab_curve(short, 100.0, cfg)
+    got = {st.key: st for st in derive(cfg, lab, "short.csv", None, None)}
+    hi = lab.points[-1][1]
+    assert got["setpoint.max"].value == math.floor(hi * 100) / 100 < 11.5 and "ends at pH" in got["setpoint.max"].why
+    assert "setpoint.min" not in got  # the curve starts at 1.2, below the limit 2
+    tuned = parse_config(tuned_data(cfg, got.values()), "tuned", tmp_path)  # check-config's rules hold
+    assert tuned.setpoint.max == got["setpoint.max"].value and tuned.strategy.characterizer.sample_ml == 100.0
 
 
 def test_only_the_setpoints_asked_for_must_be_reachable(tmp_path: Path) -> None:
@@ -330,11 +340,11 @@ def test_a_curve_not_covering_the_setpoint_is_refused_before_the_plant_is_touche
     counter = holding(emu, "step")
     short = tmp_path / "short.csv"
     lines = PILOT_CURVE.read_text().splitlines()
-    short.write_text("\n".join(ln for ln in lines if ln.startswith(("#", "base")) or float(ln.split(",")[1]) < 11.0))
+    short.write_text("\n".join(ln for ln in lines if ln.startswith(("#", "base")) or float(ln.split(",")[1]) < 6.0))
     out = tmp_path / "tuned.toml"
     res = commission(base, "--titration", str(short), "--out", str(out))
     assert res.returncode == 2
-    assert f"{short}: the curve's pH" in res.stderr and "setpoint.min–max 2–12" in res.stderr
+    assert f"{short}: the curve's pH" in res.stderr and "does not cover the setpoint(s) 7" in res.stderr
     assert not out.exists()
     assert holding(emu, "step") == counter  # the plant never advanced
     assert_valves_where_found(emu)

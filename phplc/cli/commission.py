@@ -39,7 +39,7 @@ PLC; `phplc autotune`'s test), and write a complete config whose characterizer i
 loops from Ku and Pu and the share loop from the curve; every derived value carries a comment saying what was
 measured. The valve commands are read before and written back after, whatever happens (SIGINT too).
 Exit 0: written; 1: a relay test aborted or did not oscillate (the valves put back); 2: usage: bad arguments,
-config or curve, a curve that does not cover the setpoint limits, I/O that does not answer (nothing written)."""
+config or curve, a curve that does not cover the setpoint, I/O that does not answer (nothing written)."""
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:

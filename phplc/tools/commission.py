@@ -91,19 +91,31 @@ class Setting:
         return ".".join(self.path)
 
 
+def setpoints_asked(cfg: Config) -> list[float]:
+    """The setpoints the config asks for: its value, its schedule's and its square wave's levels."""
+    sp = cfg.setpoint
+    return sorted({sp.value, *(st.ph for st in sp.schedule), *((sp.square.low, sp.square.high) if sp.square else ())})
+
+
 def read_lab_curve(path: Path, sample_ml: float, cfg: Config) -> LabCurve:
     """The curve from the CSV (the characterizer's own reader and checks); CommissionError with each ``FILE:LINE``
-    problem, or if its pH range does not cover the setpoint limits."""
+    problem, or if its pH range does not cover a setpoint the config asks for (the operator's limits beyond it are
+    narrowed by ``derive``)."""
     if not (math.isfinite(sample_ml) and sample_ml > 0.0):
         raise CommissionError([f"--sample-ml: must be a positive volume, got {sample_ml:g}"])
     points, problems = read_titration_csv(path)
     if problems:
         raise CommissionError(problems)
     ch = CharacterizerConfig(titration=str(path), sample_ml=sample_ml, points=points)
-    sp = cfg.setpoint
-    problems = ch.setpoint_problems(sp.min, sp.max)
-    if problems:
-        raise CommissionError(problems)
+    lo, hi = points[0][1], points[-1][1]
+    off = [ph for ph in setpoints_asked(cfg) if not lo <= ph <= hi]
+    if off:
+        raise CommissionError(
+            [
+                f"{path}: the curve's pH {lo:g}–{hi:g} does not cover the setpoint(s) "
+                f"{', '.join(f'{ph:g}' for ph in off)} the config asks for (titrate further)"
+            ]
+        )
     curve = ch.to_params()
     assert curve is not None
     return LabCurve(path, sample_ml, tuple(points), curve)
@@ -261,9 +273,21 @@ def derive(
     span = f"{len(lab.points)} points, pH {lab.points[0][1]:g}–{lab.points[-1][1]:g} on {v:g} ml"
     out.append(Setting(("strategy", "characterizer", "titration"), titration, f"lab titration: {span}"))
     out.append(Setting(("strategy", "characterizer", "sample_ml"), v, "the lab sample's volume (--sample-ml)"))
+    # The operator's setpoint limits must lie on the curve (check-config's rule: off it the controller would work
+    # off the lab's data); beyond it they are narrowed to what was titrated: a sample cannot be titrated below its
+    # own pH, and a weak batch starts above a limit of 2.
+    lo, hi = lab.points[0][1], lab.points[-1][1]
+    if sp.min < lo:
+        new_min = math.ceil(lo * 100.0) / 100.0
+        why = f"the lab curve starts at pH {lo:g} (the sample's own): the base config's {sp.min:g} is off it"
+        out.append(Setting(("setpoint", "min"), new_min, why))
+    if sp.max > hi:
+        new_max = math.floor(hi * 100.0) / 100.0
+        why = f"the lab curve ends at pH {hi:g}: the base config's {sp.max:g} is off it"
+        out.append(Setting(("setpoint", "max"), new_max, why))
     # The setpoints the config asks for must be reachable within the share limits; the operator's limits need not
     # be (a setpoint at pH 2 on an effluent of pH 1.9 asks for almost no base: the share holds at its limit).
-    wanted = sorted({sp.value, *(st.ph for st in sp.schedule), *((sp.square.low, sp.square.high) if sp.square else ())})
+    wanted = setpoints_asked(cfg)
     off = [
         f"{ph:g} (share {curve.share_at(ph):.4f})"
         for ph in wanted
