@@ -5,7 +5,8 @@ For each plant (the pilot and the three plants written for issue 21, config/plan
 three commissionings: from the plant's own lab record (docs/plants/lab-titration-<plant>.csv), and from the record of
 a sample of another batch whose acid was 20 % stronger or 20 % weaker than the plant's feed
 (``plant-emulator titrate --lab --set acid_line.feed_concentration_mol_l=…``, written to config/commissioned/lab/).
-The plant is running when commissioned (settled at pH 7 with 0.75 L/min in all). Nothing else is given: the base
+The plant is commissioned as its file starts it (the tank at its initial pH, both valves closed: a plant before its
+first start-up; the valves are found closed and put back closed). Nothing else is given: the base
 config is config/emulator.toml (the I/O, the valves' compensation, the safety limits), every chemistry-dependent
 value comes from the curve, the relay tests and the tank test. The emulator listens on a port
 the OS picks; the written config names the base config's port again (the port the config's users run it on).
@@ -63,14 +64,23 @@ def _commission(plant: str, curve: Path, out: Path) -> dict[str, object]:
         done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
         if done.returncode != 0:
             raise SystemExit(f"phplc commission on {plant} ({curve.name}) failed:\n{done.stderr}")
-        text = out.read_text(encoding="utf-8").replace(f"port = {emu.port}", base_port.group(0))
-        out.write_text(text, encoding="utf-8")
+        out.write_text(
+            tidy(out.read_text(encoding="utf-8"), base, curve, emu.port, base_port.group(0)), encoding="utf-8"
+        )
         return {
             "plant": plant,
             "curve": str(curve.relative_to(ROOT)),
             "wall_s": time.perf_counter() - t0,
             "derived": json.loads(done.stdout),
         }
+
+
+def tidy(text: str, base: Path, curve: Path, port: int, base_port_line: str) -> str:
+    """The written config as its users read it: the base config's port again, and the files it came from named
+    relative to the repository (not this run's temporary copy and absolute paths)."""
+    text = text.replace(f"port = {port}", base_port_line)
+    text = text.replace(f"base config: {base}", "base config: config/emulator.toml")
+    return text.replace(f"lab titration: {curve}", f"lab titration: {curve.relative_to(ROOT)}")
 
 
 def main() -> int:
@@ -85,7 +95,8 @@ def main() -> int:
             _titrate_batch(plant, factor, curve)
             summary.append(_commission(plant, curve, OUT / f"{plant}-{batch}.toml"))
         print(f"commissioned {plant}", file=sys.stderr)
-    (OUT / "commissioning.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    text = json.dumps(summary, indent=2).replace(f"{ROOT}/", "")  # paths relative to the repository
+    (OUT / "commissioning.json").write_text(text + "\n", encoding="utf-8")
     return 0
 
 
