@@ -12,11 +12,12 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from ..config import Config, ConfigError, load_config, parse_config
+from ..config import ConfigError
 from ..ops.logsetup import configure
 from ..progress import Progress
 from ..tools.autotune import AutotuneError, AutotuneSettings, format_table, run_autotune
 from ..tools.relay_analysis import TUNING_RULES
+from .common import load_with_clock
 
 _CLI_DESCRIPTION = """\
 Relay-feedback (Åström–Hägglund) tuning of one flow loop over the configured I/O. The other valve is held, the
@@ -63,18 +64,9 @@ def add_parser(sub: Any) -> None:
     p.set_defaults(func=cmd_autotune)
 
 
-def _load(args: argparse.Namespace) -> Config:
-    cfg = load_config(args.config)
-    if args.clock and args.clock != cfg.scan.clock:
-        data = cfg.model_dump(mode="json")
-        data["scan"]["clock"] = args.clock
-        cfg = parse_config(data, f"{args.config} (with --clock {args.clock})")
-    return cfg
-
-
 def cmd_autotune(args: argparse.Namespace) -> int:
     try:
-        cfg = _load(args)
+        cfg = load_with_clock(args.config, args.clock)
     except ConfigError as exc:
         for problem in exc.problems:
             print(f"{exc.source}: {problem}", file=sys.stderr)

@@ -14,7 +14,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from ..config import Config, ConfigError, load_config, parse_config
+from ..config import Config, ConfigError
 from ..ops.logsetup import configure
 from ..tools.commission import (
     CommissionError,
@@ -30,7 +30,7 @@ from ..tools.commission import (
 from ..tools.commission_session import RelayOptions, SessionError, SessionResult, run_session
 from ..tools.config_toml import render_toml
 from ..version import package_version
-from .common import report_config_error
+from .common import load_with_clock, report_config_error
 
 _CLI_DESCRIPTION = """\
 Commission the controller for a plant (docs/commissioning.md): read the lab titration of the plant's acid feed
@@ -69,15 +69,6 @@ def add_parser(sub: Any, help_line: str) -> None:
     p.set_defaults(func=cmd_commission)
 
 
-def _load(args: argparse.Namespace) -> Config:
-    cfg = load_config(args.config)
-    if args.clock and args.clock != cfg.scan.clock:
-        data = cfg.model_dump(mode="json")
-        data["scan"]["clock"] = args.clock
-        cfg = parse_config(data, f"{args.config} (with --clock {args.clock})", Path(args.config).parent)
-    return cfg
-
-
 def _fail(msg: str, status: int) -> int:
     print(f"phplc commission: {msg}", file=sys.stderr)
     return status
@@ -85,7 +76,7 @@ def _fail(msg: str, status: int) -> int:
 
 def cmd_commission(args: argparse.Namespace) -> int:
     try:
-        cfg = _load(args)
+        cfg = load_with_clock(args.config, args.clock)
     except ConfigError as exc:
         return report_config_error(exc)
     out = Path(args.out)

@@ -19,6 +19,7 @@ import dataclasses
 import json
 import signal
 import sys
+from collections.abc import Callable
 from types import FrameType
 from typing import Any, Final
 
@@ -139,14 +140,7 @@ def _play(args: argparse.Namespace, log: Log) -> None:
         )
         if pb.unserved:
             print(f"phplc replay: not in the log, not served: {', '.join(pb.unserved)}", file=sys.stderr)
-        tty = sys.stderr.isatty()
-        while not pb.wait(0.25):
-            if tty:
-                sys.stderr.write(f"\rplaying scan {pb.current_scan} ({pb.reads} reads, {pb.writes} writes)\x1b[K")
-                sys.stderr.flush()
-        if tty:
-            sys.stderr.write("\n")
-        pb.join(5.0)
+        _show_until_done(pb, lambda: f"playing scan {pb.current_scan} ({pb.reads} reads, {pb.writes} writes)")
         if pb.error is not None:
             raise ReplayError(f"{log.paths[0]}: playback failed: {type(pb.error).__name__}: {pb.error}")
         print(
@@ -156,6 +150,18 @@ def _play(args: argparse.Namespace, log: Log) -> None:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _show_until_done(pb: Any, status: Callable[[], str]) -> None:
+    """Wait for a playback to end, its ``status`` line redrawn on stderr when it is a terminal; then join it."""
+    tty = sys.stderr.isatty()
+    while not pb.wait(0.25):
+        if tty:
+            sys.stderr.write(f"\r{status()}\x1b[K")
+            sys.stderr.flush()
+    if tty:
+        sys.stderr.write("\n")
+    pb.join(5.0)
 
 
 def _play_live(args: argparse.Namespace, log: Log) -> None:
@@ -174,14 +180,7 @@ def _play_live(args: argparse.Namespace, log: Log) -> None:
             file=sys.stderr,
             flush=True,
         )
-        tty = sys.stderr.isatty()
-        while not pb.wait(0.25):
-            if tty:
-                sys.stderr.write(f"\rplayed {pb.messages_played} messages\x1b[K")
-                sys.stderr.flush()
-        if tty:
-            sys.stderr.write("\n")
-        pb.join(5.0)
+        _show_until_done(pb, lambda: f"played {pb.messages_played} messages")
         if pb.error is not None:
             raise ReplayError(f"{log.paths[0]}: live playback failed: {type(pb.error).__name__}: {pb.error}")
         print(

@@ -144,8 +144,13 @@ def _loop_pid(cfg: Config, loop: LoopName) -> PidConfig:
 
 def _write_safe(cfg: Config, io: TagIO, retry_wait_s: float = 2.0) -> bool:
     """Both valves to ``safety.safe_*_valve``; after a comm failure, once more when the links are back."""
-    b, s = cfg.bindings, cfg.safety
-    outputs = b.output_values(s.safe_acid_valve, s.safe_base_valve)
+    return write_valves(cfg, io, cfg.safety.safe_acid_valve, cfg.safety.safe_base_valve, retry_wait_s)
+
+
+def write_valves(cfg: Config, io: TagIO, acid: float, base: float, retry_wait_s: float = 2.0) -> bool:
+    """Both valves to these commands, the way out of a test (True if written): after a comm failure, once more when
+    the links are back; never raises over the error that brought it here."""
+    outputs = cfg.bindings.output_values(acid, base)
     try:
         if not io.write(outputs):
             return True

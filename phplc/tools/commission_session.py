@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from ..config import Config
 from ..engine.clock import Clock, ConfigMismatch, RealtimeClock, prepare_lockstep
 from ..io.modbus import TagIO
-from .autotune import AutotuneError, AutotuneResult, AutotuneSettings, run_autotune
+from .autotune import AutotuneError, AutotuneResult, AutotuneSettings, run_autotune, write_valves
 from .commission import LoopName, UltimatePoint
 
 
@@ -234,14 +233,5 @@ def _relay(
 
 
 def _restore(cfg: Config, io: TagIO, found: tuple[float, float], retry_wait_s: float = 2.0) -> bool:
-    """The valves back to the commands found; after a comm failure, once more when the links are back."""
-    outputs = cfg.bindings.output_values(*found)
-    try:
-        if not io.write(outputs):
-            return True
-        deadline = time.monotonic() + retry_wait_s
-        for link in io.links.values():
-            link.wait_up(max(0.0, deadline - time.monotonic()))
-        return not io.write(outputs)
-    except Exception:  # the way out must not raise over the original error
-        return False
+    """The valves back to the commands found."""
+    return write_valves(cfg, io, *found, retry_wait_s)
