@@ -375,37 +375,31 @@ def test_a_relay_that_does_not_oscillate_is_refused_valves_put_back(
     assert_valves_where_found(emu)
 
 
-def test_sigint_in_realtime_puts_the_valves_back(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
-    emu = make_emulator(lockstep=False, seed=25)
-    base = base_file(tmp_path, emu.port)
-    set_valves(load_config(base))
-    out = tmp_path / "tuned.toml"
+def commission_until(args: list[str], marker: str, timeout_s: float = 60.0) -> subprocess.Popen[str]:
+    """``phplc commission ARGS`` started, and read from until a line of its stderr holds ``marker`` (bounded)."""
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "phplc.cli",
-            "commission",
-            "--config",
-            str(base),
-            "--titration",
-            str(PILOT_CURVE),
-            "--out",
-            str(out),
-            "--clock",
-            "realtime",
-        ],
+        [sys.executable, "-m", "phplc.cli", "commission", *args],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
     assert proc.stderr is not None
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + timeout_s
     seen: list[str] = []
-    while not any("waiting for the flow" in line for line in seen):
+    while not any(marker in line for line in seen):
         assert proc.poll() is None and time.monotonic() < deadline, seen
         seen.append(proc.stderr.readline())
+    return proc
+
+
+def test_sigint_in_realtime_puts_the_valves_back(make_emulator: EmulatorFactory, tmp_path: Path) -> None:
+    emu = make_emulator(lockstep=False, seed=25)
+    base = base_file(tmp_path, emu.port)
+    set_valves(load_config(base))
+    out = tmp_path / "tuned.toml"
+    args = ["--config", str(base), "--titration", str(PILOT_CURVE), "--out", str(out), "--clock", "realtime"]
+    proc = commission_until(args, "waiting for the flow")
     time.sleep(0.5)
     assert holding(emu, "acid_valve_cmd") == 50.0  # the acid relay test is under way
     proc.send_signal(signal.SIGINT)
@@ -423,19 +417,7 @@ def test_a_relay_test_cut_by_the_link_is_repeated_once(make_emulator: EmulatorFa
         base = base_file(tmp_path, proxy.port)
         out = tmp_path / "tuned.toml"
         args = ["--config", str(base), "--titration", str(PILOT_CURVE), "--out", str(out), "--tank-test", "0"]
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "phplc.cli", "commission", *args],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        assert proc.stderr is not None
-        deadline = time.monotonic() + 60
-        seen: list[str] = []
-        while not any("acid loop: cycle 2 done" in line for line in seen):
-            assert proc.poll() is None and time.monotonic() < deadline, seen
-            seen.append(proc.stderr.readline())
+        proc = commission_until(args, "acid loop: cycle 2 done")
         proxy.drop()  # every connection reset mid-test
         stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr[-3000:]
