@@ -30,6 +30,7 @@ from phplc.tools.commission import (
     fit_tank_volume,
     read_lab_curve,
     relative_name,
+    tank_test_commands,
     tuned_data,
 )
 from phplc.tools.config_toml import render_toml
@@ -300,6 +301,40 @@ def test_commission_writes_a_config_that_loads_and_runs(make_emulator: EmulatorF
         timeout=120,
     )
     assert verify.returncode == 0, verify.stdout[-2000:] + verify.stderr[-2000:]  # the log carries the curve
+
+
+def test_the_tank_test_drives_the_valves_to_the_setpoints_share(tmp_path: Path) -> None:
+    cfg = load_config(EMULATOR_TOML)
+    lab = read_lab_curve(PILOT_CURVE, 100.0, cfg)
+    s = lab.curve.share_at(cfg.setpoint.value)
+    h = cfg.strategy.hybrid
+    acid, base = tank_test_commands(cfg, lab.curve)
+    assert acid == pytest.approx(h.valve_open_acid_pct_per_flow * (1 - s) * h.total_flow)
+    assert base == pytest.approx(h.valve_open_base_pct_per_flow * s * h.total_flow)
+    assert 0.0 < acid < 100.0 and 0.0 < base < 100.0
+
+
+def test_a_plant_found_with_its_valves_closed_still_gives_its_tank(
+    make_emulator: EmulatorFactory, tmp_path: Path
+) -> None:
+    """A plant before its first start-up: held where found, nothing would move and the fit would say nothing; the
+    tank test drives the valves to the setpoint's share, and the valves are closed again at the end."""
+    emu = make_emulator(lockstep=True, seed=23)
+    base = base_file(tmp_path, emu.port)
+    closed = {"acid_valve_cmd": 0.0, "base_valve_cmd": 0.0}
+    io = TagIO(load_config(base), [])
+    try:
+        assert io.start(wait_s=5.0) and io.write(closed) == []
+    finally:
+        io.close()
+    out = tmp_path / "tuned.toml"
+    res = commission(base, "--titration", str(PILOT_CURVE), "--out", str(out), "--json")
+    assert res.returncode == 0, res.stderr[-3000:]
+    acid, base_pct = tank_test_commands(load_config(base), read_lab_curve(PILOT_CURVE, 100.0, load_config(base)).curve)
+    assert f"tank test: valves at acid {acid:.2f} %, base {base_pct:.2f} %" in res.stderr
+    keys = {s["key"]: s for s in json.loads(res.stdout)["settings"]}
+    assert keys["strategy.model.tank_volume"]["value"] == pytest.approx(2.5, rel=0.05)  # the emulator's mixer
+    assert {k: holding(emu, k) for k in closed} == closed
 
 
 def test_no_relay_keeps_the_base_flow_loops(make_emulator: EmulatorFactory, tmp_path: Path) -> None:

@@ -25,6 +25,7 @@ from ..tools.commission import (
     fit_tank_volume,
     read_lab_curve,
     relative_name,
+    tank_test_commands,
     tuned_data,
 )
 from ..tools.commission_session import RelayOptions, SessionError, SessionResult, run_session
@@ -56,8 +57,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         "--tank-test",
         type=float,
         default=600.0,
-        help="after the relay tests, record the tank's return this long, s, to measure its volume (0: none, keep "
-        "strategy.model.tank_volume; default 600)",
+        help="after the relay tests, hold the valves at the setpoint's share (the curve's) and record the tank "
+        "this long, s, to measure its volume (0: none, keep strategy.model.tank_volume; default 600)",
     )
     p.add_argument("--json", action="store_true", help="print the derived values as JSON instead of a table")
 
@@ -100,7 +101,13 @@ def cmd_commission(args: argparse.Namespace) -> int:
         session = run_session(
             cfg,
             relay=not args.no_relay,
-            options=RelayOptions(args.bias, args.amplitude, args.max_duration, tank_test_s=args.tank_test),
+            options=RelayOptions(
+                args.bias,
+                args.amplitude,
+                args.max_duration,
+                tank_test_s=args.tank_test,
+                tank_valves=tank_test_commands(cfg, lab.curve),
+            ),
             stop=stop,
             progress=lambda m: print(f"phplc commission: {m}", file=sys.stderr, flush=True),
         )

@@ -230,6 +230,23 @@ def fit_tank_volume(
     return TankFit(math.nan if at_bound else volume, s0, math.sqrt(ss / len(use)), len(use), span, rel_error)
 
 
+def tank_test_commands(cfg: Config, curve: TitrationCurve) -> tuple[float, float]:
+    """The valve commands (acid, base), % of the tank test: the curve's share at the setpoint of
+    ``strategy.hybrid.total_flow``, through the config's nominal valve characteristic (``valve_open_*_pct_per_flow``).
+
+    The test needs the tank to move on the curve's axis: held at the commands found, a plant found with both valves
+    closed (before its first start-up) does not move at all, and the fit then says nothing (measured: volumes 46–81 %
+    high or refused on the commissioned set). Driven to where the controller will run it, the tank travels from
+    wherever the relay tests left it to the setpoint's share, and the measured flows, not these commands, enter the
+    fit, so a characteristic that is only nominal costs nothing but the span.
+    """
+    h = cfg.strategy.hybrid
+    s = min(max(curve.share_at(cfg.setpoint.value), 0.0), 1.0)
+    acid = h.valve_open_acid_pct_per_flow * (1.0 - s) * h.total_flow
+    base = h.valve_open_base_pct_per_flow * s * h.total_flow
+    return min(max(acid, 0.0), 100.0), min(max(base, 0.0), 100.0)
+
+
 def tank_time_s(cfg: Config, volume: float | None = None) -> float:
     """τ = V/F: the mixer's volume (measured, or ``strategy.model.tank_volume``) over ``strategy.hybrid``'s total."""
     m = cfg.strategy.model
@@ -352,7 +369,7 @@ def derive(
             Setting(
                 ("strategy", "model", "tank_volume"),
                 volume,
-                f"tank test: the share's return after the relay tests (V·ds/dt = F_base − s·F on the curve's axis, "
+                f"tank test: the tank driven to the setpoint's share (V·ds/dt = F_base − s·F on the curve's axis, "
                 f"{tank.samples} readings over a share span {tank.span:.3g}, rms misfit {tank.rms:.2g}, standard "
                 f"error {100 * tank.rel_error:.2g} %)",
             )

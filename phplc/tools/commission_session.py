@@ -39,12 +39,13 @@ class RelayOptions:
     amplitude_pct: float = 40.0
     max_duration_s: float = 1200.0
     connect_wait_s: float = 5.0
-    tank_test_s: float = 600.0  # after the relay tests: the tank's return, valves back where found (0: none)
+    tank_test_s: float = 600.0  # after the relay tests: the tank test's record, s (0: none)
+    tank_valves: tuple[float, float] | None = None  # its valve commands (acid, base), %; None: the ones found
 
 
 @dataclass
 class TankRecord:
-    """The tank test: scan time, pH and both flows, every scan, with the valves back at the commands found."""
+    """The tank test: scan time, pH and both flows, every scan, with the valves held at the test's commands."""
 
     t_s: list[float] = field(default_factory=list)
     ph: list[float] = field(default_factory=list)
@@ -113,8 +114,12 @@ def run_session(
                 for loop in ("acid", "base"):
                     result.relays[loop] = _relay(cfg, loop, found, options, stop, say)
                 if options.tank_test_s > 0.0:
-                    say(f"tank test: valves back where found, the tank's return recorded for {options.tank_test_s:g} s")
-                    result.tank = _tank_test(cfg, io, found, options.tank_test_s, stop)
+                    valves = options.tank_valves or found
+                    say(
+                        f"tank test: valves at acid {valves[0]:.2f} %, base {valves[1]:.2f} %, the tank recorded for "
+                        f"{options.tank_test_s:g} s"
+                    )
+                    result.tank = _tank_test(cfg, io, valves, options.tank_test_s, stop)
         except BaseException as exc:
             restored = _restore(cfg, io, found)
             if isinstance(exc, SessionError):
@@ -175,13 +180,13 @@ def _read_cells(cfg: Config, io: TagIO, found: tuple[float, float], stop: thread
 
 
 def _tank_test(
-    cfg: Config, io: TagIO, found: tuple[float, float], duration_s: float, stop: threading.Event
+    cfg: Config, io: TagIO, valves: tuple[float, float], duration_s: float, stop: threading.Event
 ) -> TankRecord:
-    """Hold the valves at the commands found and record pH and flows (a bad pH reading is NaN, left out)."""
+    """Hold the valves at ``valves`` and record pH and flows (a bad pH reading is NaN, left out)."""
     b = cfg.bindings
     clock = _clock(cfg, io)
     clock.start()
-    outputs = b.output_values(*found)
+    outputs = b.output_values(*valves)
     rec = TankRecord()
     for _ in range(max(1, round(duration_s / cfg.scan.period_s))):
         if stop.is_set():
