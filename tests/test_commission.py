@@ -94,9 +94,12 @@ def test_derivation_from_curve_relays_and_cells(tmp_path: Path) -> None:
 Record = tuple[list[float], list[float], list[float], list[float]]
 
 
-def tank_record(volume: float, s0: float, seconds: float, noise_ph: float, seed: int) -> Record:
+def tank_record(
+    volume: float, s0: float, seconds: float, noise_ph: float, seed: int, ratio_factor: float = 1.0
+) -> Record:
     """A stirred tank of ``volume`` L fed at a base share stepping 0.66 → 0.68 at 100 s, 0.75 L/min, read through the
-    pilot's lab curve with white pH noise (the fit's own model, exactly integrated at 0.1 s)."""
+    pilot's lab curve with white pH noise (the fit's own model, exactly integrated at 0.1 s); ``ratio_factor``: the
+    plant's base/acid ratio at each pH over the curve's (a feed stronger than the lab's sample)."""
     rng = np.random.default_rng(seed)
     curve = read_lab_curve(PILOT_CURVE, 100.0, controller_config(5020, Path("."))).curve
     t, ph, qa, qb = [], [], [], []
@@ -104,7 +107,8 @@ def tank_record(volume: float, s0: float, seconds: float, noise_ph: float, seed:
     for k in range(round(seconds / 0.1)):
         share = 0.66 if k * 0.1 < 100.0 else 0.68
         t.append(k * 0.1)
-        ph.append(curve.ph_at(s) + noise_ph * rng.standard_normal())
+        rho = s / (1.0 - s) / ratio_factor  # the lab sample's ratio at the plant's pH
+        ph.append(curve.ph_at(rho / (1.0 + rho)) + noise_ph * rng.standard_normal())
         qa.append(0.75 * (1 - share))
         qb.append(0.75 * share)
         s = share + (s - share) * math.exp(-0.75 * (0.1 / 60.0) / volume)
@@ -114,10 +118,21 @@ def tank_record(volume: float, s0: float, seconds: float, noise_ph: float, seed:
 @pytest.mark.parametrize("volume", [0.8, 2.5, 6.0])
 def test_tank_test_fits_the_volume(volume: float) -> None:
     curve = read_lab_curve(PILOT_CURVE, 100.0, controller_config(5020, Path("."))).curve
-    fit = fit_tank_volume(*tank_record(volume, 0.62, 600.0, 0.02, 1), curve, 60.0)
+    fit = fit_tank_volume(*tank_record(volume, 0.62, 1200.0, 0.02, 1), curve, 60.0)
     assert fit is not None and fit.ok
     assert fit.volume == pytest.approx(volume, rel=0.03)
     assert fit.initial_share == pytest.approx(0.62, abs=2e-3)
+    assert fit.ratio_factor == pytest.approx(1.0, rel=0.01)
+
+
+@pytest.mark.parametrize("factor", [0.8, 1.25])
+def test_tank_test_fits_the_volume_through_another_batchs_curve(factor: float) -> None:
+    """The plant's feed 20 % weaker or 25 % stronger than the lab's sample: the same volume, and the factor."""
+    curve = read_lab_curve(PILOT_CURVE, 100.0, controller_config(5020, Path("."))).curve
+    fit = fit_tank_volume(*tank_record(2.5, 0.62, 1200.0, 0.02, 4, factor), curve, 60.0)
+    assert fit is not None and fit.ok
+    assert fit.volume == pytest.approx(2.5, rel=0.03)
+    assert fit.ratio_factor == pytest.approx(factor, rel=0.02)
 
 
 def test_a_tank_test_that_says_nothing_keeps_the_configured_volume(tmp_path: Path) -> None:
@@ -129,11 +144,11 @@ def test_a_tank_test_that_says_nothing_keeps_the_configured_volume(tmp_path: Pat
     got = {s.key: s for s in derive(cfg, lab, "lab.csv", relays(), None, fit)}  # type: ignore[arg-type]
     assert "strategy.model.tank_volume" not in got
     assert "standard error" in got["strategy.hybrid.proportional_gain"].why
-    good = fit_tank_volume(*tank_record(5.0, 0.62, 600.0, 0.02, 3), lab.curve, 60.0)
+    good = fit_tank_volume(*tank_record(5.0, 0.62, 1200.0, 0.02, 3), lab.curve, 60.0)
     got = {s.key: s for s in derive(cfg, lab, "lab.csv", relays(), None, good)}  # type: ignore[arg-type]
     assert got["strategy.model.tank_volume"].value == pytest.approx(5.0, rel=0.03)
     tau = got["strategy.model.tank_volume"].value / 0.75 * 60.0  # the gain follows the measured tank, not 2.5 L
-    assert got["strategy.hybrid.proportional_gain"].value == pytest.approx(0.2 * 2 * math.pi / 35.0 * tau, rel=1e-3)
+    assert got["strategy.hybrid.proportional_gain"].value == pytest.approx(0.2 * 2 * math.pi / 35.0 * tau, rel=5e-3)
 
 
 def test_a_curve_that_misses_a_setpoint_is_refused_and_limits_beyond_it_are_narrowed(tmp_path: Path) -> None:

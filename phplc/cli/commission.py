@@ -56,9 +56,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--tank-test",
         type=float,
-        default=600.0,
+        default=1200.0,
         help="after the relay tests, hold the valves at the setpoint's share (the curve's) and record the tank "
-        "this long, s, to measure its volume (0: none, keep strategy.model.tank_volume; default 600)",
+        "this long, s, to measure its volume (0: none, keep strategy.model.tank_volume; default 1200, three "
+        "residence times of a 5 L tank at 0.75 L/min)",
     )
     p.add_argument("--json", action="store_true", help="print the derived values as JSON instead of a table")
 

@@ -24,10 +24,12 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
+
+import numpy as np
 
 from ..config import Config, parse_config
 from ..control.curve import TitrationCurve
@@ -143,6 +145,7 @@ class TankFit:
     samples: int
     span: float
     rel_error: float
+    ratio_factor: float = 1.0  # the plant's base/acid ratio s/(1 − s) over the curve's, as fitted
 
     @property
     def ok(self) -> bool:
@@ -156,6 +159,10 @@ CORRELATION_S = 10.0
 MAX_REL_ERROR = 0.05
 #: Bounds of the volume search, as the residence time V/F at the record's mean flow: 1 s to 10 h.
 TANK_TIME_BOUNDS_S = (1.0, 36000.0)
+#: Bounds of the plant's base/acid ratio as a factor of the lab curve's (log): a sample a third to 3× as strong.
+RATIO_FACTOR_LOG_BOUNDS = (math.log(1.0 / 3.0), math.log(3.0))
+#: The tank test's record is thinned to at most this many readings (the fit's cost is linear in them).
+MAX_READINGS = 1500
 
 
 def fit_tank_volume(
@@ -166,68 +173,89 @@ def fit_tank_volume(
     curve: TitrationCurve,
     flow_time_unit_s: float,
 ) -> TankFit | None:
-    """The tank's volume from its return to the valves' commands after the relay tests, on the lab curve's axis.
+    """The tank's volume from the tank test's record (pH and both flows), on the lab curve's axis.
 
     With the curve, a reading's pH is the tank's base share s = curve.share_at(pH), and a stirred tank mixes
     linearly in s: V·ds/dt = F_base − s·(F_acid + F_base) with the measured flows, whatever the chemistry. For a
-    trial V the record's s(t) is s(0)·Φ(t) + r(t) (Φ the decay, r the response to the flows), so the best s(0) is
-    a linear least-squares fit and V a one-dimensional search (golden section on log V). Readings outside the
-    curve's pH range are not used (the share there is extrapolation). None: too few usable readings.
+    trial V the record's s(t) is s(0)·Φ(t) + r(t) (Φ the decay, r the response to the flows). A lab sample is
+    never quite the plant's feed (another batch: ±20 % in strength), and a stronger acid needs proportionally more
+    base for every pH, so the plant's base/acid ratio s/(1 − s) is taken as g times the curve's; fitted with g = 1
+    the commissioned set's batch curves gave volumes 0.5–2.8× the true one. For a trial V the best g (golden section
+    on log g) and s(0) (linear least squares on the plant's axis) are found, the misfit measured on the curve's
+    axis, and V is a one-dimensional search on that profile (golden section on log V). Readings outside the curve's
+    pH are not used (the share there is extrapolation). None: too few usable readings.
     """
     n = len(t_s)
     if n < 3 or not (len(ph) == len(acid_flow) == len(base_flow) == n):
         return None
+    keep = range(0, n, max(1, n // MAX_READINGS))  # one reading per scan is more than the tank's lag resolves
+    t_k = [t_s[i] for i in keep]
+    q = [max(acid_flow[i] + base_flow[i], 0.0) for i in keep]
+    qb = [base_flow[i] for i in keep]
     lo_ph, hi_ph = curve.phs[0], curve.phs[-1]
-    meas = [curve.share_at(p) if lo_ph <= p <= hi_ph else math.nan for p in ph]
-    use = [i for i in range(n) if math.isfinite(meas[i])]
-    q = [max(a + b, 0.0) for a, b in zip(acid_flow, base_flow, strict=True)]
-    mean_q = sum(q) / n
+    meas = [curve.share_at(ph[i]) if lo_ph <= ph[i] <= hi_ph else math.nan for i in keep]
+    use = np.array([i for i, m in enumerate(meas) if math.isfinite(m) and 0.0 < m < 1.0])
+    mean_q = sum(q) / len(q)
     if len(use) < 3 or mean_q <= 0.0:
         return None
+    y = np.array(meas)[use]
+    rho = y / (1.0 - y)  # the curve's base/acid volume ratio at each reading
 
-    def residual(volume: float) -> tuple[float, float]:
-        """(sum of squares, s(0)) for this volume: Φ and r by exact steps of the linear ODE between readings."""
-        phi, r = [1.0] * n, [0.0] * n
-        for k in range(1, n):
-            dt = (t_s[k] - t_s[k - 1]) / flow_time_unit_s
-            qk, bk = q[k - 1], base_flow[k - 1]
-            decay = math.exp(-qk * dt / volume)
-            target = bk / qk if qk > 0.0 else r[k - 1]
+    def response(volume: float) -> tuple[np.ndarray, np.ndarray]:
+        """Φ and r at the used readings, by exact steps of the linear ODE between readings."""
+        phi, r = [1.0] * len(q), [0.0] * len(q)
+        for k in range(1, len(q)):
+            dt = (t_k[k] - t_k[k - 1]) / flow_time_unit_s
+            decay = math.exp(-q[k - 1] * dt / volume)
+            target = qb[k - 1] / q[k - 1] if q[k - 1] > 0.0 else r[k - 1]
             phi[k] = phi[k - 1] * decay
             r[k] = r[k - 1] * decay + target * (1.0 - decay)
-        sxx = sum(phi[i] * phi[i] for i in use)
-        s0 = sum(phi[i] * (meas[i] - r[i]) for i in use) / sxx
-        return sum((s0 * phi[i] + r[i] - meas[i]) ** 2 for i in use), s0
+        return np.array(phi)[use], np.array(r)[use]
+
+    def misfit(phi: np.ndarray, r: np.ndarray, log_g: float) -> tuple[float, float]:
+        """(sum of squares on the curve's axis, s(0)) with the plant's ratio g times the curve's."""
+        g = math.exp(log_g)
+        true = g * rho / (1.0 + g * rho)
+        s0 = float(np.dot(phi, true - r) / np.dot(phi, phi))
+        pred = np.clip(s0 * phi + r, 1e-12, 1.0 - 1e-12)
+        back = pred / (1.0 - pred) / g
+        return float(np.sum((back / (1.0 + back) - y) ** 2)), s0
+
+    def residual(volume: float) -> tuple[float, float, float]:
+        """(sum of squares, s(0), g) for this volume, at the best g."""
+        phi, r = response(volume)
+        log_g = _golden(lambda x: misfit(phi, r, x)[0], *RATIO_FACTOR_LOG_BOUNDS, 40)
+        ss, s0 = misfit(phi, r, log_g)
+        return ss, s0, math.exp(log_g)
 
     to_v = mean_q / flow_time_unit_s  # V = τ·F
-    a, b = math.log(TANK_TIME_BOUNDS_S[0] * to_v), math.log(TANK_TIME_BOUNDS_S[1] * to_v)
-    g = (math.sqrt(5.0) - 1.0) / 2.0
-    c, d = b - g * (b - a), a + g * (b - a)
-    fc, fd = residual(math.exp(c))[0], residual(math.exp(d))[0]
-    for _ in range(80):
-        if fc < fd:
-            b, d, fd = d, c, fc
-            c = b - g * (b - a)
-            fc = residual(math.exp(c))[0]
-        else:
-            a, c, fc = c, d, fd
-            d = a + g * (b - a)
-            fd = residual(math.exp(d))[0]
-    volume = math.exp(0.5 * (a + b))
-    ss, s0 = residual(volume)
+    bounds = (math.log(TANK_TIME_BOUNDS_S[0] * to_v), math.log(TANK_TIME_BOUNDS_S[1] * to_v))
+    volume = math.exp(_golden(lambda x: residual(math.exp(x))[0], *bounds, 60))
+    ss, s0, g = residual(volume)
     h = 0.05  # the curvature of the misfit in V: its standard error, readings thinned to one per CORRELATION_S
     curv = (residual(volume * (1 + h))[0] + residual(volume * (1 - h))[0] - 2.0 * ss) / (h * volume) ** 2
-    n_eff = max(2.0, (t_s[use[-1]] - t_s[use[0]]) / CORRELATION_S)
-    rel_error = math.sqrt(2.0 * ss / len(use) / curv * len(use) / n_eff) / volume if curv > 0.0 else math.inf
-    at_bound = (
-        min(
-            abs(math.log(volume) - x)
-            for x in (math.log(TANK_TIME_BOUNDS_S[0] * to_v), math.log(TANK_TIME_BOUNDS_S[1] * to_v))
-        )
-        < 1e-3
-    )
-    span = max(meas[i] for i in use) - min(meas[i] for i in use)
-    return TankFit(math.nan if at_bound else volume, s0, math.sqrt(ss / len(use)), len(use), span, rel_error)
+    n_eff = max(2.0, (t_k[use[-1]] - t_k[use[0]]) / CORRELATION_S)
+    rel_error = math.sqrt(2.0 * ss / n_eff / curv) / volume if curv > 0.0 else math.inf
+    at_bound = min(abs(math.log(volume) - x) for x in bounds) < 1e-3
+    span = float(y.max() - y.min())
+    return TankFit(math.nan if at_bound else volume, s0, math.sqrt(ss / len(use)), len(use), span, rel_error, g)
+
+
+def _golden(f: Callable[[float], float], a: float, b: float, iterations: int) -> float:
+    """The minimizer of a unimodal ``f`` on [a, b] by golden-section search."""
+    k = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - k * (b - a), a + k * (b - a)
+    fc, fd = f(c), f(d)
+    for _ in range(iterations):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - k * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + k * (b - a)
+            fd = f(d)
+    return 0.5 * (a + b)
 
 
 def tank_test_commands(cfg: Config, curve: TitrationCurve) -> tuple[float, float]:
@@ -371,7 +399,8 @@ def derive(
                 volume,
                 f"tank test: the tank driven to the setpoint's share (V·ds/dt = F_base − s·F on the curve's axis, "
                 f"{tank.samples} readings over a share span {tank.span:.3g}, rms misfit {tank.rms:.2g}, standard "
-                f"error {100 * tank.rel_error:.2g} %)",
+                f"error {100 * tank.rel_error:.2g} %; the plant's base/acid ratio {tank.ratio_factor:.3g}× the "
+                "curve's)",
             )
         )
         tau = tank_time_s(cfg, volume)

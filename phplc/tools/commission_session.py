@@ -39,7 +39,7 @@ class RelayOptions:
     amplitude_pct: float = 40.0
     max_duration_s: float = 1200.0
     connect_wait_s: float = 5.0
-    tank_test_s: float = 600.0  # after the relay tests: the tank test's record, s (0: none)
+    tank_test_s: float = 1200.0  # after the relay tests: the tank test's record, s (0: none)
     tank_valves: tuple[float, float] | None = None  # its valve commands (acid, base), %; None: the ones found
 
 
