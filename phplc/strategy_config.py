@@ -108,6 +108,12 @@ class PidConfig(Model):
     out_min: float = 0.0
     out_max: float = 100.0
     rate_limit_per_s: float | None = Field(None, gt=0, description="output rate limit, units/s")
+    anti_windup: Literal["back_calculation", "reset_feedback"] = Field(
+        "back_calculation",
+        description="while the output is limited: back_calculation pulls the integral until the output is at the "
+        "limit (time tracking_time_s); reset_feedback lets it follow the limited output (time Ti), so a large P "
+        "does not wind it the other way (phplc/control/pid.py)",
+    )
 
     def to_params(self) -> PidParams:
         return PidParams(**self.model_dump())

@@ -174,6 +174,39 @@ def test_anti_windup_back_calculation() -> None:
     assert o.p + o.i - 100.0 == pytest.approx(0.65 * 8.0 * pid.tracking_time, rel=1e-6)
 
 
+def _time_down(pid: Pid) -> float:
+    """A flow loop on a valve lagging 40 s, settled at 52 %, its setpoint cut to 4 % (a share loop's bang): the time
+    until the flow is within 1 % of the setpoint."""
+    dt, tau, stem = 0.1, 40.0, 52.0
+    pid.track(52.0)
+    for k in range(9000):
+        o = pid.step(52.0 if k < 100 else 4.0, stem, dt)
+        stem += (o.output - stem) * dt / tau
+        if k >= 100 and stem < 5.0:
+            return (k - 100) * dt
+    return INF
+
+
+def test_reset_feedback_does_not_wind_the_other_way() -> None:
+    """Held at the low limit by a large negative P, back-calculation (Tt = sqrt(Ti·Td) < Ti) winds I up towards
+    u_sat − P, so the output leaves the limit long before the flow arrives and the approach crawls; reset feedback
+    keeps I at the limit (Ti·I' = u_sat − D − I): the valve stays shut until P lets go, as fast as the lag allows."""
+    kw = {"kp": 8.07, "ki": 0.1104, "kd": 42.57, "filter_n": 2.0}  # the pilot's relay-tested flow loop
+    fastest = 40.0 * math.log(52.0 / 5.0)  # the valve shut all the way
+    back = _time_down(Pid(**kw))  # type: ignore[arg-type]
+    reset = _time_down(Pid(**kw, anti_windup="reset_feedback"))  # type: ignore[arg-type]
+    assert reset <= 1.02 * fastest and back > 2.0 * fastest
+    unsat = Pid(kp=8.0, ki=0.11, kd=0.0, anti_windup="reset_feedback")
+    same = Pid(kp=8.0, ki=0.11, kd=0.0)
+    for pid in (unsat, same):
+        pid.track(50.0)
+    for k in range(200):  # within the limits the two are the same PI
+        a, b = unsat.step(51.0, 50.0 + 0.001 * k, 0.1), same.step(51.0, 50.0 + 0.001 * k, 0.1)
+        assert a.output == b.output
+    with pytest.raises(ValueError, match="anti_windup"):
+        Pid(anti_windup="clamp")  # type: ignore[arg-type]
+
+
 def test_back_calculation_stable_for_large_dt() -> None:
     pid = Pid(kd=0.0, tracking_time=0.01)
     integrals = [pid.step(20.0, 0.0, 10.0).i for _ in range(50)]

@@ -6,6 +6,13 @@ Ideal parallel (non-interacting) form with setpoint weighting::
     I' = Ki·(r − y) + (u_sat − u)/Tt            back-calculation anti-windup
     Tf·D' + D = Kd·d/dt(c·r − y),  Tf = Td/N, Td = Kd/Kp
 
+or, with ``anti_windup="reset_feedback"``, while the output is limited the integral follows the output sent,
+Ti·I' = u_sat − D − I (Ti = Kp/Ki): the positive-feedback ("external reset") PI of DCS blocks (McMillan, *Good
+Tuning*, ISA), where the reset is a filter of the output actually sent. Back-calculation keeps u = P + I + D at the
+limit, so a large P (a big setpoint step, a valve lagging 40 s behind it) drives I the other way by as much, and
+when the error shrinks the output crosses to the opposite limit and the integral takes minutes to unwind; reset
+feedback leaves I at the limit, and the output leaves it as P does.
+
 The block never reads a clock: the scan engine passes ``dt``. The integral and the derivative filter are
 discretised with backward Euler (implicit), which is stable for any ``dt``; the back-calculation term is
 implicit too, so a large ``dt/Tt`` cannot make the integrator oscillate. All state is in :class:`PidState`,
@@ -146,6 +153,7 @@ class Pid:
         "kp",
         "output_limits",
         "rate_limit",
+        "reset_time",
         "tf",
         "tracking_time",
     )
@@ -163,6 +171,7 @@ class Pid:
         output_limits: tuple[float, float] = (0.0, 100.0),
         rate_limit: float | None = None,
         initial_output: float | None = None,
+        anti_windup: Literal["back_calculation", "reset_feedback"] = "back_calculation",
     ) -> None:
         """Create the block.
 
@@ -185,6 +194,8 @@ class Pid:
             rate_limit: largest output change per second (None: unlimited); protects valves from slamming.
             initial_output: the output assumed before the first scan (the valve's position at start-up): the
                 rate limit and MANUAL start from it. None: 0 clamped into the limits.
+            anti_windup: ``back_calculation`` (I pulled until u is at the limit, time ``Tt``) or
+                ``reset_feedback`` (I follows the limited output less D, time Ti; see the module).
         """
         for name, value in (("kp", kp), ("ki", ki), ("kd", kd)):
             if not math.isfinite(value) or value < 0.0:
@@ -216,6 +227,10 @@ class Pid:
                 tracking_time = math.sqrt(kd / ki) or kp / ki
         if not (tracking_time > 0.0):
             raise ValueError(f"PID tracking_time must be positive, got {tracking_time!r}")
+        if anti_windup not in ("back_calculation", "reset_feedback"):
+            raise ValueError(f"PID anti_windup must be back_calculation or reset_feedback, got {anti_windup!r}")
+        # reset feedback's filter time: Ti, or Tt where there is no Ti (kp 0)
+        self.reset_time = (kp / ki if kp > 0.0 else tracking_time) if anti_windup == "reset_feedback" else None
         self.kp = float(kp)
         self.ki = float(ki)
         self.kd = float(kd)
@@ -361,8 +376,12 @@ class Pid:
             else:
                 out = hi if u > hi else lo
                 saturated = True
+                if self.reset_time is not None and self.ki > 0.0:
+                    # Reset feedback, implicit: Ti·(I_k − I_{k−1})/dt = out − d − I_k.
+                    k = dt / self.reset_time
+                    integral = (self._integral + k * (out - d)) / (1.0 + k)
                 # Implicit back-calculation: I_k = I_cand + (dt/Tt)·(out − (p + I_k + d)).
-                if self.tracking_time != math.inf:
+                elif self.tracking_time != math.inf:
                     k = dt / self.tracking_time
                     integral = (integral + k * (out - p - d)) / (1.0 + k)
         if not (math.isfinite(out) and math.isfinite(integral) and math.isfinite(d)):
@@ -391,6 +410,7 @@ class PidParams:
     out_min: float
     out_max: float
     rate_limit_per_s: float | None
+    anti_windup: Literal["back_calculation", "reset_feedback"] = "back_calculation"
 
 
 def make_pid(p: PidParams, initial_output: float = 0.0) -> Pid:
@@ -406,4 +426,5 @@ def make_pid(p: PidParams, initial_output: float = 0.0) -> Pid:
         output_limits=(p.out_min, p.out_max),
         rate_limit=p.rate_limit_per_s,
         initial_output=initial_output,
+        anti_windup=p.anti_windup,
     )

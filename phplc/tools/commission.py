@@ -288,7 +288,8 @@ def proportional_gain(tau_s: float, pu_s: float) -> tuple[float, float]:
 
 
 def flow_loop_settings(up: UltimatePoint) -> list[Setting]:
-    """Tyreus–Luyben PID gains from the relay test (derivative filter and limits stay the base config's)."""
+    """Tyreus–Luyben PID gains from the relay test, with reset-feedback anti-windup (derivative filter and limits stay
+    the base config's)."""
     g = tyreus_luyben(up.ku, up.pu_s, "PID")
     what = f"relay test: Ku {up.ku:.3g}, Pu {up.pu_s:.3g} s ({up.cycles} cycles, a {up.amplitude_pct:.3g} %)"
     loop = ("flow_loops", up.loop)
@@ -296,6 +297,13 @@ def flow_loop_settings(up: UltimatePoint) -> list[Setting]:
         Setting((*loop, "kp"), _round(g.kp), f"{what} → Tyreus–Luyben Kc = Ku/2.2"),
         Setting((*loop, "ki"), _round(g.ki), f"Tyreus–Luyben Ki = Kc/Ti, Ti = 2.2·Pu = {2.2 * up.pu_s:.3g} s"),
         Setting((*loop, "kd"), _round(g.kd), f"Tyreus–Luyben Kd = Kc·Td, Td = Pu/6.3 = {up.pu_s / 6.3:.3g} s"),
+        Setting(
+            (*loop, "anti_windup"),
+            "reset_feedback",
+            "a setpoint step of the share drives both valves to their stops while the flows lag them by the "
+            "actuators' tens of seconds; back-calculation then winds the integral the other way by the large P and "
+            "the flow overshoots for minutes (phosphate step up 258 → 118 s with reset feedback; docs/commissioning.md)",
+        ),
     ]
 
 
