@@ -326,6 +326,35 @@ def test_the_trim_is_fast_only_on_a_departure_beyond_trim_fast_error() -> None:
     assert moved(fast, [*settled, 6.9], 10.0) == moved(slow, [*settled, 6.9], 10.0) != 0.0  # inside: slow
 
 
+def test_a_load_change_is_integrated_fast_until_the_ph_has_settled_again() -> None:
+    """The fast phase of a load change ends when the pH has stayed inside trim_fast_error for trim_arm_s again,
+    not at the band's edge: the fast integral, still driven while the pH returns, has carried the trim past the new
+    equilibrium, and that overshoot is removed at the rate that made it, not 14× slower (issue 21: the commissioned
+    pilot sat at 6.8 for 80 s after the −20 % acid step)."""
+    fast = HybridConfig(trim_fast_rate=0.7, trim_fast_error=0.2, trim_arm_s=3.0).to_params()
+    base, arm = fast.initial_base_share, round(fast.trim_arm_s / DT)
+    loop = ShareLoop(fast)
+    loop._armed, loop._setpoint = True, 7.0
+
+    def moved(ph: float, u: float) -> float:
+        before = loop.trim
+        loop.step(u, ph, 7.0, base, fast.excess_per_share, DT, hold=False)
+        return loop.trim - before
+
+    for _ in range(arm + 1):
+        moved(7.0, 0.0)  # settled at 7
+    first = moved(6.9, 10.0)  # inside, settled: the slow rate
+    for _ in range(20):
+        moved(6.0, 60.0)  # the departure: a load change
+    back = [moved(6.9, 10.0) for _ in range(arm + 2)]  # back inside: fast until settled again for trim_arm_s
+    assert back[0] == pytest.approx(14.0 * first, rel=1e-12)
+    assert back[arm - 2] == pytest.approx(14.0 * first, rel=1e-12)
+    assert back[-1] == pytest.approx(first, rel=1e-12)  # settled again: slow
+    for _ in range(5):
+        moved(6.7, 30.0)  # the next departure is a load change again
+    assert moved(6.9, 10.0) == pytest.approx(14.0 * first, rel=1e-12)
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_no_windup_while_the_operator_has_the_valves(kind: str) -> None:
     c = controller(kind)

@@ -102,6 +102,7 @@ class ShareLoop:
         "_cache_key",
         "_calm_s",
         "_fast_ok",
+        "_load",
         "_setpoint",
         "_settled_s",
         "_start_share",
@@ -117,6 +118,7 @@ class ShareLoop:
         self._armed = False  # the error has been inside trim_band since start-up / the last setpoint change
         self._fast_ok = False  # since then the error has stayed inside trim_fast_error for trim_arm_s: settled,
         self._calm_s = 0.0  # so a departure is a load change; _calm_s: how long it has stayed inside
+        self._load = False  # a load change is being removed: from the departure until settled again
         self._settled_s = 0.0  # how long the error has stayed inside trim_band, while not armed
         self._start_share = NAN  # bumpless start: the share the first scan must produce
         self._setpoint = NAN
@@ -225,6 +227,7 @@ class ShareLoop:
             self._setpoint = setpoint
             self._armed = False
             self._fast_ok = False
+            self._load = False
             self._calm_s = 0.0
             self._settled_s = 0.0
         if not self._armed:
@@ -242,11 +245,13 @@ class ShareLoop:
         if cfg.trim_fast_rate is not None:
             if abs(e) <= cfg.trim_fast_error:
                 self._calm_s += dt
-                self._fast_ok = self._fast_ok or self._calm_s >= cfg.trim_arm_s
+                if self._calm_s >= cfg.trim_arm_s:  # settled (again): the next departure is a load change
+                    self._fast_ok, self._load = True, False
             else:
                 self._calm_s = 0.0
-                if self._fast_ok:
-                    rate = cfg.trim_fast_rate
+                self._load = self._load or self._fast_ok
+            if self._load:
+                rate = cfg.trim_fast_rate
         trim = old if hold else old + rate * (u / 100.0) * g * dt
         # Anti-windup: integrating may not push the share beyond its limits, but the clamp never moves the trim to
         # cancel a saturated proportional path (after a visit to pH 12.7 that left a trim holding the share at its
