@@ -326,44 +326,6 @@ def test_the_trim_is_fast_only_on_a_departure_beyond_trim_fast_error() -> None:
     assert moved(fast, [*settled, 6.9], 10.0) == moved(slow, [*settled, 6.9], 10.0) != 0.0  # inside: slow
 
 
-def test_what_the_fast_trim_carried_past_is_taken_back_fast_until_the_ph_has_settled_again() -> None:
-    """After a load change, inside trim_fast_error, the trim is fast on the far side of the setpoint from where the
-    pH went, beyond half the band, until the pH has settled again (trim_arm_s inside): the fast integral, still
-    driven while the pH returns, has carried the trim past the new equilibrium, and that is taken back at the rate
-    that made it, not 14× slower (issue 21: the commissioned pilot sat at 6.8 for 80 s after the −20 % acid step).
-    On the near side and within half the band (the noise, the approach) it stays slow."""
-    fast = HybridConfig(trim_fast_rate=0.7, trim_fast_error=0.2, trim_arm_s=3.0).to_params()
-    slow = dataclasses.replace(fast, trim_fast_rate=None)
-    base, arm = fast.initial_base_share, round(fast.trim_arm_s / DT)
-    loops = {h: ShareLoop(h) for h in (fast, slow)}
-    for loop in loops.values():
-        loop._armed, loop._setpoint = True, 7.0
-
-    def ratio(ph: float, u: float) -> float:
-        """One scan at ``ph`` on both loops: the fast loop's trim move over the slow one's."""
-        moves = []
-        for h, loop in loops.items():
-            before = loop.trim
-            loop.step(u, ph, 7.0, base, h.excess_per_share, DT, hold=False)
-            moves.append(loop.trim - before)
-        return moves[0] / moves[1] if moves[1] else math.nan
-
-    for _ in range(arm + 1):
-        ratio(7.0, 0.0)  # settled at 7 (no move: u 0)
-    assert ratio(7.15, -9.0) == pytest.approx(1.0)  # settled, inside: slow
-    for _ in range(5):
-        assert ratio(6.0, 60.0) == pytest.approx(14.0)  # the departure (to the acid side): a load change
-    assert ratio(6.9, 9.0) == pytest.approx(1.0)  # back inside on the near side: slow (the approach)
-    assert ratio(7.15, -9.0) == pytest.approx(14.0)  # past the setpoint, beyond half the band: fast
-    assert ratio(7.05, -8.0) == pytest.approx(1.0)  # within half the band: slow (the noise)
-    assert ratio(7.15, -9.0) == pytest.approx(14.0)
-    for _ in range(arm):
-        ratio(7.05, -8.0)  # settled again
-    assert ratio(7.15, -9.0) == pytest.approx(1.0)  # the load change is removed: slow
-    assert ratio(7.4, -30.0) == pytest.approx(14.0)  # the next departure, the other way
-    assert ratio(6.85, 9.0) == pytest.approx(14.0)  # its far side is now the acid one
-
-
 @pytest.mark.parametrize("kind", KINDS)
 def test_no_windup_while_the_operator_has_the_valves(kind: str) -> None:
     c = controller(kind)

@@ -88,18 +88,16 @@ class ShareLoop:
     d(trim)/dt = r·(u/100)·g, u the fuzzy output on the pH error e and g the titration curve's secant
     slope between pH and setpoint, (x_sp − x)/(E·e) — the local slope at the setpoint when e → 0. The secant
     makes the trim an integral action on the excess-base error whose gain the fuzzy sets shape. r is trim_rate,
-    or trim_fast_rate from a departure beyond trim_fast_error out of a settled pH (e inside it for trim_arm_s since
-    the last setpoint change) until e has stayed inside it for trim_arm_s again: a load change is integrated away
-    fast, and so is the overshoot of the new equilibrium that the fast integral builds while the pH returns, which
-    at trim_rate would take minutes; near a settled setpoint, where the error is mostly noise, a fast integral
-    would carry that noise into the next setpoint change, and on an approach it would overshoot. At setpoints where
+    or trim_fast_rate while |e| > trim_fast_error once e has stayed inside it for trim_arm_s since the last
+    setpoint change (settled): a load change is integrated away fast, while near the setpoint, where the error is
+    mostly noise, a fast integral would carry that noise into the next setpoint change, and on an approach it would
+    overshoot. At setpoints where
     the curve is flatter than at ``trim_slope_ph`` the gain is scaled down by the ratio of the two slopes: a share
     bias learned there is too coarse for neutral, where it would be carried after the next setpoint change.
     """
 
     __slots__ = (
         "_armed",
-        "_away",
         "_cache",
         "_cache_key",
         "_calm_s",
@@ -119,7 +117,6 @@ class ShareLoop:
         self._armed = False  # the error has been inside trim_band since start-up / the last setpoint change
         self._fast_ok = False  # since then the error has stayed inside trim_fast_error for trim_arm_s: settled,
         self._calm_s = 0.0  # so a departure is a load change; _calm_s: how long it has stayed inside
-        self._away = 0.0  # a load change: the sign of the error that left the settled band, until settled again
         self._settled_s = 0.0  # how long the error has stayed inside trim_band, while not armed
         self._start_share = NAN  # bumpless start: the share the first scan must produce
         self._setpoint = NAN
@@ -228,7 +225,6 @@ class ShareLoop:
             self._setpoint = setpoint
             self._armed = False
             self._fast_ok = False
-            self._away = 0.0
             self._calm_s = 0.0
             self._settled_s = 0.0
         if not self._armed:
@@ -244,19 +240,13 @@ class ShareLoop:
         old = self.trim
         rate = cfg.trim_rate
         if cfg.trim_fast_rate is not None:
-            band = cfg.trim_fast_error
-            if abs(e) <= band:
+            if abs(e) <= cfg.trim_fast_error:
                 self._calm_s += dt
-                if self._calm_s >= cfg.trim_arm_s:  # settled (again): the next departure is a load change
-                    self._fast_ok, self._away = True, 0.0
+                self._fast_ok = self._fast_ok or self._calm_s >= cfg.trim_arm_s
             else:
                 self._calm_s = 0.0
-                if self._fast_ok and self._away == 0.0:
-                    self._away = math.copysign(1.0, e)
-            # Fast beyond the band on a load change, and on the far side of the setpoint from where the pH went,
-            # beyond half the band, until settled: what the fast integral carried past the new equilibrium.
-            if self._away != 0.0 and (abs(e) > band or (self._away * e < 0.0 and abs(e) > 0.5 * band)):
-                rate = cfg.trim_fast_rate
+                if self._fast_ok:
+                    rate = cfg.trim_fast_rate
         trim = old if hold else old + rate * (u / 100.0) * g * dt
         # Anti-windup: integrating may not push the share beyond its limits, but the clamp never moves the trim to
         # cancel a saturated proportional path (after a visit to pH 12.7 that left a trim holding the share at its
