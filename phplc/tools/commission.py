@@ -183,7 +183,7 @@ def fit_tank_volume(
     the commissioned set's batch curves gave volumes 0.5–2.8× the true one. For a trial V the best g (golden section
     on log g) and s(0) (linear least squares on the plant's axis) are found, the misfit measured on the curve's
     axis, and V is a one-dimensional search on that profile (golden section on log V). Readings outside the curve's
-    pH are not used (the share there is extrapolation). None: too few usable readings.
+    pH range are not used (the share there is extrapolation). None: too few usable readings.
     """
     n = len(t_s)
     if n < 3 or not (len(ph) == len(acid_flow) == len(base_flow) == n):
@@ -300,9 +300,9 @@ def flow_loop_settings(up: UltimatePoint) -> list[Setting]:
         Setting(
             (*loop, "anti_windup"),
             "reset_feedback",
-            "a setpoint step of the share drives both valves to their stops while the flows lag them by the "
-            "actuators' tens of seconds; back-calculation then winds the integral the other way by the large P and "
-            "the flow overshoots for minutes (phosphate step up 258 → 118 s with reset feedback; docs/commissioning.md)",
+            "the method: a share step drives both valves to their stops while the flows lag them by the actuators' "
+            "tens of seconds; back-calculation then winds the integral against the large P and the flow misses its "
+            "setpoint for minutes after (docs/commissioning.md, 'Two method fixes')",
         ),
     ]
 
