@@ -416,7 +416,7 @@ def test_endpoints_are_encrypted_only_and_none_or_anonymous_is_refused(rig: Rig,
             await connect(rig.port, pki, password="wrong")
 
     run(body())
-    assert rig.svc.opcua is not None and rig.svc.opcua.users.refused >= 2
+    assert rig.svc.opcua is not None and rig.svc.opcua.logins_refused >= 2
 
 
 def test_untrusted_client_certificate_is_refused_until_trusted(rig: Rig, pki: dict[str, Any]) -> None:
@@ -457,21 +457,85 @@ def test_anonymous_when_allowed_is_read_only(
 
 
 # -- the scan's side --------------------------------------------------------------------------------------------
-def test_the_scan_never_waits_for_the_opcua_server(rig: Rig) -> None:
+def test_the_scan_never_waits_for_the_opcua_server(rig: Rig, pki: dict[str, Any]) -> None:
+    """The server's process stopped (SIGSTOP) while the scan runs on and an alarm is raised and cleared: the scans
+    do not wait, the stalled records are superseded (not queued), and both alarm events still arrive."""
     opcua = rig.svc.opcua
-    assert opcua is not None
+    assert opcua is not None and opcua.pid is not None
+    events: list[Any] = []
+
+    class Handler:
+        def event_notification(self, ev: Any) -> None:
+            events.append(ev)
+
+    async def body() -> None:
+        c = await connect(rig.port, pki, user=VIEWER)
+        try:
+            sub = await c.create_subscription(rig.svc.cfg.scan.period_s * 1000, Handler())
+            await sub.subscribe_events(c.get_node(ua.NodeId("pilot", 2)), ua.ObjectIds.AlarmConditionType)
+            await asyncio.to_thread(rig.scan, 2)
+            await asyncio.to_thread(rig.wait_served, 1)
+            updates = opcua.updates
+            faults = FaultRegisters(rig.svc.cfg.devices[0].port)
+            os.kill(opcua.pid, signal.SIGSTOP)  # the server's process can no longer run
+            try:
+                t0 = time.monotonic()
+                await asyncio.to_thread(rig.scan, 20)
+                faults.sensor("ph", SensorFault.NAN)
+                await asyncio.to_thread(rig.scan, 2)
+                faults.clear()
+                await asyncio.to_thread(rig.scan, 28)
+                assert time.monotonic() - t0 < 30
+                assert opcua.published == 52 and opcua.updates == updates  # handed over, nothing taken yet
+                assert any("bad_ph" in r["alarms"] for r in rig.records[-30:])
+                assert "bad_ph" not in rig.records[-1]["alarms"]
+            finally:
+                os.kill(opcua.pid, signal.SIGCONT)
+                faults.close()
+            await asyncio.to_thread(rig.scan)
+            await asyncio.to_thread(rig.wait_served, 52)
+            assert opcua.updates <= updates + 3  # the stalled records were superseded, not queued
+            deadline = time.monotonic() + 10
+            while len(ph := [e for e in events if e.ConditionName == "bad_ph"]) < 2:
+                assert time.monotonic() < deadline, events
+                await asyncio.sleep(0.02)
+            assert [e.Message.Text for e in ph] == ["bad_ph raised", "bad_ph cleared"]  # no transition lost
+        finally:
+            await c.disconnect()
+
+    run(body())
+
+
+def test_a_dead_opcua_server_is_logged_and_the_scan_goes_on(rig: Rig) -> None:
+    opcua = rig.svc.opcua
+    assert opcua is not None and opcua.pid is not None
     rig.scan(2)
-    stalled = threading.Event()
-    blocker = threading.Thread(target=opcua.call, args=(lambda: (time.sleep(2.0), stalled.set()),), daemon=True)
-    blocker.start()
-    time.sleep(0.1)  # the server's loop is now blocked
-    updates = opcua.updates
-    rig.scan(50)
-    assert not stalled.is_set()  # 50 scans while the server could not run
-    assert opcua.published == 52 and opcua.updates == updates  # handed over, nothing taken yet
-    blocker.join(10)
-    rig.wait_served(51)
-    assert opcua.updates <= updates + 2  # the stalled records were superseded, not queued
+    os.kill(opcua.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while opcua.alive:
+        assert time.monotonic() < deadline, "the death was not noticed"
+        time.sleep(0.01)
+    rec = rig.scan(5)  # the controller scans on
+    assert rec["scan"] == 6 and rec["x"]["comm_ok"]
+    t0 = time.monotonic()
+    summary = rig.stop()
+    assert time.monotonic() - t0 < 10
+    events = [m.data for m in iter_messages(summary.files[0], topics=["/events"])]
+    died = [e for e in events if e["kind"] == "opcua_server_died"]
+    assert len(died) == 1 and died[0]["exitcode"] == -signal.SIGKILL
+
+
+def test_stop_is_bounded_when_the_server_hangs(rig: Rig) -> None:
+    opcua = rig.svc.opcua
+    assert opcua is not None and opcua.pid is not None
+    rig.scan(2)
+    pid = opcua.pid
+    os.kill(pid, signal.SIGSTOP)  # a hung server: it will not answer "stop"
+    t0 = time.monotonic()
+    opcua.stop(timeout_s=1.0)
+    assert time.monotonic() - t0 < 8
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # ended (killed, then reaped)
 
 
 def test_off_by_default_and_a_clear_error_without_asyncua(

@@ -21,7 +21,7 @@ import re
 import secrets
 import socket
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -162,6 +162,7 @@ class UserManager:
         self._users: dict[str, UserEntry] = {}
         self._stamp: tuple[int, int] | None = None
         self.refused = 0
+        self.on_refused: Callable[[], None] | None = None  # the server's process counts refusals in shared memory
         self.reload()
 
     def reload(self) -> None:
@@ -219,6 +220,8 @@ class UserManager:
 
     def _refuse(self, why: str, user: str | None) -> None:
         self.refused += 1
+        if self.on_refused is not None:
+            self.on_refused()
         self.log.warning("opcua_login_refused", reason=why, user=user)
         return None
 
@@ -280,6 +283,7 @@ class TrustedClients:
         self.validator = CertificateValidator(opts, self.store)
         self._stamp: tuple[int, int] | None = None
         self.refused = 0
+        self.on_refused: Callable[[], None] | None = None
         self.log = structlog.get_logger("phplc.opcua")
 
     def _dir_stamp(self) -> tuple[int, int]:
@@ -297,6 +301,8 @@ class TrustedClients:
             await self.validator.validate(cert, app_description)
         except ServiceError as exc:
             self.refused += 1
+            if self.on_refused is not None:
+                self.on_refused()
             der = cert.public_bytes(Encoding.DER)
             thumb = cert.fingerprint(_sha1()).hex()
             kept = self.rejected_dir / f"{_safe(app_description.ApplicationUri)}-{thumb[:16]}.der"
