@@ -98,7 +98,8 @@ class ServerProcess:
         rec_sock.setblocking(False)
         self.log = structlog.get_logger("phplc.opcua")
         unsecured = "None" in oc.security_policies
-        self.users = UserManager(Path(paths["users_file"]), allow_anonymous=oc.allow_anonymous, allow_unsecured=unsecured)
+        users_file = Path(paths["users_file"])
+        self.users = UserManager(users_file, allow_anonymous=oc.allow_anonymous, allow_unsecured=unsecured)
         self.clients = TrustedClients(Path(paths["trust_dir"]), self.state_dir / "crl", self.state_dir / "rejected")
         self.users.on_refused = lambda: self._count(LOGINS_REFUSED)
         self.clients.on_refused = lambda: self._count(CERTS_REFUSED)
