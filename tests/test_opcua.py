@@ -696,3 +696,93 @@ def test_none_when_configured_is_an_unsecured_endpoint(
         run(body())
     finally:
         r.stop()
+
+
+async def _x509_on_an_unsecured_channel(port: int, pki: dict[str, Any], *, keep: bool = False) -> Client:
+    """Activate a session with the operator's X.509 user token, correctly signed, on an unsecured channel."""
+    from asyncua.crypto import uacrypto
+
+    url = f"opc.tcp://127.0.0.1:{port}/phplc/"
+    c = Client(url, timeout=10)
+    await c.connect_socket()
+    await c.send_hello()
+    await c.open_secure_channel()
+    try:
+        params = ua.CreateSessionParameters(
+            ClientDescription=ua.ApplicationDescription(ApplicationUri=CLIENT_URI),
+            EndpointUrl=url,
+            SessionName="x509-none",
+            ClientNonce=os.urandom(32),
+            RequestedSessionTimeout=60000,
+        )
+        created = await c.uaclient.create_session(params)
+        key = await uacrypto.load_private_key(str(pki["user"].key))
+        server_cert = (pki["server_state"] / "server-cert.der").read_bytes()
+        signature = ua.SignatureData(
+            Algorithm="http://www.w3.org/2001/04/xmldsig-more#rsa-sha256",
+            # the challenge: the server's certificate (not sent on this channel) and the session's nonce
+            Signature=uacrypto.sign_sha256(key, server_cert + created.ServerNonce),
+        )
+        token = ua.X509IdentityToken(PolicyId="certificate", CertificateData=pki["user"].der)
+        await c.uaclient.activate_session(
+            ua.ActivateSessionParameters(UserIdentityToken=token, UserTokenSignature=signature)
+        )
+    except BaseException:
+        c.disconnect_socket()
+        raise
+    if not keep:
+        c.disconnect_socket()
+    return c
+
+
+def test_an_x509_user_token_is_refused_when_none_is_configured(
+    make_emulator: EmulatorFactory, tmp_path: Path, pki: dict[str, Any]
+) -> None:
+    """With an unsecured endpoint configured, X.509 user tokens are neither offered nor accepted: asyncua would
+    take one on the unsecured channel (the user's key proven, the session in clear)."""
+    r = make_rig(make_emulator, tmp_path, pki, security_policies=["None", "Basic256Sha256"])
+    try:
+        r.scan(2)
+
+        async def body() -> None:
+            c = Client(f"opc.tcp://127.0.0.1:{r.port}/phplc/", timeout=10)
+            endpoints = await c.connect_and_get_server_endpoints()
+            tokens = {t.TokenType for e in endpoints for t in e.UserIdentityTokens}
+            assert tokens == {ua.UserTokenType.UserName}
+            with pytest.raises(ua.uaerrors.BadIdentityTokenRejected):
+                await _x509_on_an_unsecured_channel(r.port, pki)
+            with pytest.raises(ua.UaError):  # nor on an encrypted channel
+                await connect(r.port, pki, user_cert=True)
+
+        run(body())
+    finally:
+        r.stop()
+
+
+def test_an_x509_session_on_an_unsecured_channel_can_do_nothing(rig: Rig, pki: dict[str, Any]) -> None:
+    """Without a None endpoint (the default), asyncua still opens an unsecured channel (for discovery) and activates
+    a session on it with an X.509 user token; every request of that session is then refused."""
+    rig.scan(2)
+    rig.wait_served(1)
+
+    async def body() -> None:
+        c = await _x509_on_an_unsecured_channel(rig.port, pki, keep=True)
+        try:
+            for call in (
+                node(c, "Status.scan_number").read_value,
+                node(c, "Control").get_children,
+                lambda: node(c, "Control.mode").write_value(ua.Variant("manual", ua.VariantType.String)),
+                lambda: c.create_subscription(100, None),
+            ):
+                with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+                    await call()
+        finally:
+            c.disconnect_socket()
+        c = await connect(rig.port, pki, user_cert=True)  # the same user on an encrypted channel: served
+        try:
+            assert await node(c, "Status.scan_number").read_value() == 1
+        finally:
+            await c.disconnect()
+
+    run(body())
+    assert rig.scan()["mode"] == "auto"

@@ -254,6 +254,8 @@ class ServerProcess:
         server.subscribe_server_callback(CallbackType.PreWrite, self._pre_write)
         await self._build(server)
         await server.start()
+        if "None" not in oc.security_policies and server.bserver is not None:
+            server.bserver.set_policies(channel_policies(server, oc.security_policies))
         self._server = server
         self.port = int(server.bserver.port) if server.bserver is not None else oc.port
         self.log.info("opcua_serving", host=oc.host, port=self.port, policies=oc.security_policies)
@@ -431,6 +433,33 @@ def identity_tokens(policies: Sequence[str], allow_anonymous: bool) -> list[type
     if allow_anonymous:
         tokens.append(ua.AnonymousIdentityToken)
     return tokens
+
+
+def channel_policies(server: Any, policies: Sequence[str]) -> list[Any]:
+    """The secure channels' policies as asyncua makes them, plus an unsecured one for discovery only.
+
+    asyncua 2.1.0 opens an unsecured channel even when no None endpoint is offered (clients need one for
+    GetEndpoints), and on it a session's requests go unchecked: an X.509 user token activates a session there (the
+    user manager cannot see the channel). The None policy added here carries a ruleset that refuses every request
+    but discovery and the session services (which asyncua never submits to a ruleset), so such a session can
+    activate and then do nothing: every read, browse, subscription or write answers BadUserAccessDenied."""
+    from asyncua.crypto import security_policies as sp
+    from asyncua.crypto.permission_rules import PermissionRuleset, SimpleRoleRuleset
+
+    class DiscoveryOnly(PermissionRuleset):
+        def check_validity(self, user: Any, action_type: Any, body: Any) -> bool:
+            return False
+
+    ua = _ua()
+    factory: Any = sp.SecurityPolicyFactory  # untyped in asyncua, as is its default ruleset
+    roles: Any = SimpleRoleRuleset
+    out = []
+    for p in policies:
+        policy, mode, _ = sp.SECURITY_POLICY_TYPE_MAP[getattr(ua.SecurityPolicyType, POLICY_TYPES[p])]
+        cert, key = server.iserver.certificate, server.iserver.private_key
+        out.append(factory(policy, mode, cert, key, permission_ruleset=roles()))
+    out.append(factory(sp.SecurityPolicyNone, ua.MessageSecurityMode.None_, permission_ruleset=DiscoveryOnly()))
+    return out
 
 
 def _ua() -> Any:
