@@ -2,11 +2,11 @@
 
 ``opcua_space`` says what the address space holds, ``opcua_server`` runs asyncua in the spawned process; this is the
 controller's side. The scan's part is ``publish``: it pickles the part of the /scan record the address space reads
-and sends it as one datagram on a non-blocking Unix socket, about 20 µs, no lock, never a wait: a full socket (the
-server behind by ``net.unix.max_dgram_qlen`` records) drops the record (``dropped``), the next one supersedes it.
-Alarm transitions ride on the datagrams and are kept until one is sent (at most ``ALARM_BACKLOG``), so none is lost
-to a drop. (Hosted on a thread of this process instead, the server's update, 1.6 ms p50 and 3.3 ms p99 a scan of
-asyncua Python, held the GIL the woken scan needed: latency p99 1.36 → 1.72 ms, exec p99 2.01 → 2.87 ms with a
+into a shared-memory slot (``opcua_server.RecordSlot``), about 10 µs, no lock, no system call, never a wait; the
+server takes the latest when it looks, a slow one skips records. The alarm transitions not yet acknowledged by the
+server (at most ``ALARM_BACKLOG``) ride on every record, so none is lost to a skipped one. (Hosted on a thread of
+this process instead, the server's update, 1.6 ms p50 and 3.3 ms p99 a scan of asyncua Python, held the GIL the
+woken scan needed: latency p99 1.36 → 1.72 ms, exec p99 2.01 → 2.87 ms with a
 subscribed client. docs/opcua.md has the figures.)
 
 Writes: the server's process checks the session's role and each value's type, then asks here; a thread of this
@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import pickle
-import socket
 import threading
 import time
 from collections import deque
@@ -79,8 +78,8 @@ class OpcUaServer:
             )
         self._ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no copy of the scan's threads
         self._counters: Any = self._ctx.RawArray("d", child.SLOTS)
+        self._slot = child.RecordSlot(self._ctx)
         self._proc: Any = None
-        self._sock: socket.socket | None = None
         self._ctl: Any = None
         self._send_lock = threading.Lock()
         self._listener: threading.Thread | None = None
@@ -89,34 +88,32 @@ class OpcUaServer:
         # Written by the scan thread only (the listener thread reads ``_rec``, one reference).
         self._rec: dict[str, Any] | None = None
         self._pub_alarms: list[str] | None = None
-        self._pending: deque[tuple[int, list[str]]] = deque(maxlen=ALARM_BACKLOG)
+        self._pending: deque[tuple[int, int, list[str]]] = deque()  # (index, log time, alarms) not yet acknowledged
+        self._transitions = 0
         self.transitions_dropped = 0  # alarm transitions lost because the server was ALARM_BACKLOG behind
         self.published = 0  # records handed over by the scan
-        self.dropped = 0  # records the socket had no room for (superseded by the next)
+        self.dropped = 0  # records too large for the slot (none expected: a record is ~0.7 kB)
 
     # -- the scan's part: O(1), no locks, never a wait -------------------------------------------------------------
     def publish(self, rec: dict[str, Any]) -> None:
         self._rec = rec
         self.published += 1
+        ts_ns = self.engine.log_time_ns(float(rec["t"]))
+        pending = self._pending
         alarms = rec["alarms"]
         if alarms != self._pub_alarms:
             self._pub_alarms = alarms
-            if len(self._pending) == ALARM_BACKLOG:
+            self._transitions += 1
+            if len(pending) >= ALARM_BACKLOG:
+                pending.popleft()
                 self.transitions_dropped += 1
-            self._pending.append((self.engine.log_time_ns(float(rec["t"])), alarms))
-        sock = self._sock
-        if sock is None or not self.alive:
-            return
-        msg = (self.published, self.engine.log_time_ns(float(rec["t"])), slim(rec), tuple(self._pending))
-        try:
-            sock.send(pickle.dumps(msg, pickle.HIGHEST_PROTOCOL))
-        except BlockingIOError:
+            pending.append((self._transitions, ts_ns, alarms))
+        acked = self._counters[child.TRANSITIONS_ACK]
+        while pending and pending[0][0] <= acked:
+            pending.popleft()
+        msg = (self.published, ts_ns, slim(rec), tuple(pending))
+        if not self._slot.write(self.published, pickle.dumps(msg, pickle.HIGHEST_PROTOCOL)):
             self.dropped += 1
-            return
-        except OSError:  # the process is gone: the listener thread logs it
-            self.alive = False
-            return
-        self._pending.clear()
 
     # -- counters, written by the server's process -----------------------------------------------------------------
     def _counter(self, slot: int) -> int:
@@ -163,8 +160,6 @@ class OpcUaServer:
     def start(self, timeout_s: float = 60.0) -> int:
         """Spawn the server's process and wait until it listens; returns the bound port. A bind or certificate
         failure, or no answer within ``timeout_s``, raises OSError (the process is then ended)."""
-        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
-        ours.setblocking(False)
         ctl, ctl_child = self._ctx.Pipe()
         paths = {
             "state_dir": str(self.state_dir),
@@ -172,18 +167,17 @@ class OpcUaServer:
             "trust_dir": str(self.trust_dir),
             "application_uri": self.application_uri,
         }
-        args = (self.cfg, paths, theirs, ctl_child, self._counters)
+        args = (self.cfg, paths, self._slot, ctl_child, self._counters)
         proc = self._ctx.Process(target=child.main, args=args, name="phplc-opcua", daemon=True)
         proc.start()
-        theirs.close()  # the process has its own copies: a dead process is then an EOF here
-        ctl_child.close()
-        self._proc, self._sock, self._ctl = proc, ours, ctl
+        ctl_child.close()  # the process has its own copy: a dead process is then an EOF here
+        self._proc, self._ctl = proc, ctl
         try:
             self.port = self._wait_ready(timeout_s)
         except BaseException:
             self._end_process(2.0)
             raise
-        self.alive = True
+        self.alive = True  # the listener sets it False when the process ends
         self._listener = threading.Thread(target=self._listen, name="opcua-host", daemon=True)
         self._listener.start()
         return self.port
@@ -278,9 +272,7 @@ class OpcUaServer:
             alarm_transitions_dropped=self.transitions_dropped,
             exitcode=self._proc.exitcode,
         )
-        for end in (self._sock, self._ctl):
-            if end is not None:
-                end.close()
+        self._ctl.close()
         self._proc = None
 
     def _end_process(self, timeout_s: float) -> None:

@@ -4,9 +4,10 @@ encrypts in Python: 1.6 ms p50, 3.3 ms p99 per scan measured in the scan's proce
 
 ``main`` is the process's entry (``opcua.OpcUaServer`` spawns it). Two channels to the controller's process:
 
-- records: a Unix datagram socket. Each datagram is one pickled ``(seq, log_time_ns, slim record, alarm
-  transitions)``; the server drains all that are queued, keeps the latest record and every transition, and writes
-  its nodes once, so subscriptions see a data change per scan and a slow server skips records, it never queues them.
+- records: a ``RecordSlot`` in shared memory holding the latest pickled ``(seq, log_time_ns, slim record, alarm
+  transitions)``. The scan overwrites it (no system call, so it never lets go of the GIL mid-scan); the server
+  reads it every quarter period, so subscriptions see a data change per scan and a slow server skips records, it
+  never queues them. Alarm transitions are repeated in every record until the server acknowledges them.
 - control: a ``multiprocessing`` pipe. Up: ``("ready", port)`` or ``("failed", kind, message)`` once, then
   ``("log", level, fields)`` (structlog events, logged by the controller's pipeline) and ``("write", id, user,
   request)``; down: ``("answer", id, status | None, reason)`` and ``("stop",)``. The controller decides a write
@@ -24,9 +25,9 @@ import logging
 import math
 import pickle
 import signal
-import socket
 import threading
 import time
+import zlib
 from collections import deque
 from collections.abc import Mapping, MutableMapping, Sequence
 from datetime import UTC, datetime
@@ -38,18 +39,72 @@ import structlog
 from ..config import Config
 from ..engine.timing import p99
 from .opcua_security import TrustedClients, UserManager, ensure_server_certificate
-from .opcua_space import ALARM_BACKLOG, MODE_WRITES, NAMESPACE, POLICY_TYPES, SEVERITY, UNECE, UNITS_URI, Point, points
+from .opcua_space import MODE_WRITES, NAMESPACE, POLICY_TYPES, SEVERITY, UNECE, UNITS_URI, Point, points
 from .operator import TIMING_WINDOW
 
 # Counter slots of the shared array; after them, a ring of TIMING_WINDOW update durations (s) indexed by UPDATE_N.
-UPDATES, SERVED, WRITES, REFUSED, LOGINS_REFUSED, CERTS_REFUSED, RECEIVED, TRANSITIONS_DROPPED, UPDATE_N = range(9)
+UPDATES, SERVED, WRITES, REFUSED, LOGINS_REFUSED, CERTS_REFUSED, RECEIVED, TRANSITIONS_ACK, UPDATE_N = range(9)
 COUNTERS = 9
 SLOTS = COUNTERS + TIMING_WINDOW
+#: The largest pickled record the slot holds (a record is ~0.7 kB; a larger one is dropped, counted).
+SLOT_BYTES = 1 << 16
+_CUR, _SEQ, _LEN, _CRC = 0, 1, 2, 4  # the slot's header: current buffer, last seq, length and CRC per buffer
+
+
+class RecordSlot:
+    """The latest record, in shared memory, written by the scan and read by the server without a lock.
+
+    Two buffers: the writer fills the one not current, then flips ``_CUR``; the reader copies the current one and
+    checks its CRC-32, so a read the writer lapped (two publishes during one copy of a few µs) or saw out of order
+    (a weakly ordered CPU) is skipped until the next look, never used."""
+
+    def __init__(self, ctx: Any) -> None:
+        self.mem = ctx.RawArray("B", 2 * SLOT_BYTES)
+        self.hdr = ctx.RawArray("d", 6)
+        self._view: memoryview | None = None
+
+    def __getstate__(self) -> dict[str, Any]:  # passed to the spawned process with its arrays, not the view
+        return {"mem": self.mem, "hdr": self.hdr}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.mem, self.hdr, self._view = state["mem"], state["hdr"], None
+
+    def _buffer(self) -> memoryview:
+        if self._view is None:
+            self._view = memoryview(self.mem).cast("B")
+        return self._view
+
+    def write(self, seq: int, data: bytes) -> bool:
+        n = len(data)
+        if n > SLOT_BYTES:
+            return False
+        hdr = self.hdr
+        buf = 1 - int(hdr[_CUR])
+        start = buf * SLOT_BYTES
+        self._buffer()[start : start + n] = data
+        hdr[_LEN + buf] = n
+        hdr[_CRC + buf] = zlib.crc32(data)
+        hdr[_CUR] = buf
+        hdr[_SEQ] = seq
+        return True
+
+    def read(self, seen: int) -> bytes | None:
+        """The latest record's bytes if it is newer than ``seen`` (a seq) and whole, else None."""
+        hdr = self.hdr
+        if int(hdr[_SEQ]) == seen:
+            return None
+        buf = int(hdr[_CUR])
+        n = int(hdr[_LEN + buf])
+        start = buf * SLOT_BYTES
+        data = bytes(self._buffer()[start : start + n])
+        return data if n and zlib.crc32(data) == int(hdr[_CRC + buf]) else None
+
+
 #: How long a client's write waits for the controller's answer before it is refused with BadTimeout.
 ANSWER_TIMEOUT_S = 5.0
 
 
-def main(cfg: Config, paths: Mapping[str, str], rec_sock: socket.socket, ctl: Any, counters: Any) -> None:
+def main(cfg: Config, paths: Mapping[str, str], slot: RecordSlot, ctl: Any, counters: Any) -> None:
     """The spawned process: serve until told to stop or until the controller's end of the pipe closes."""
     # The controller stops us (a message, or its pipe closing when it exits): a Ctrl-C or a SIGTERM sent to the
     # whole group must not kill the server before the controller has written its safe outputs and logged.
@@ -62,7 +117,7 @@ def main(cfg: Config, paths: Mapping[str, str], rec_sock: socket.socket, ctl: An
         cache_logger_on_first_use=False,
     )
     logging.getLogger("asyncua").setLevel(logging.ERROR)  # its per-request INFO/WARNING lines; ours say why
-    asyncio.run(ServerProcess(cfg, paths, rec_sock, ctl, counters, send).run())
+    asyncio.run(ServerProcess(cfg, paths, slot, ctl, counters, send).run())
 
 
 class _Sender:
@@ -89,14 +144,14 @@ class ServerProcess:
     """The asyncua server of one controller, in the process ``main`` runs."""
 
     def __init__(
-        self, cfg: Config, paths: Mapping[str, str], rec_sock: socket.socket, ctl: Any, counters: Any, send: _Sender
+        self, cfg: Config, paths: Mapping[str, str], slot: RecordSlot, ctl: Any, counters: Any, send: _Sender
     ) -> None:
         self.cfg = cfg
         oc = cfg.opcua
         self.state_dir = Path(paths["state_dir"])
         self.application_uri = paths["application_uri"]
-        self.rec_sock, self.ctl, self.c, self.send = rec_sock, ctl, counters, send
-        rec_sock.setblocking(False)
+        self.slot, self.ctl, self.c, self.send = slot, ctl, counters, send
+        self._transitions_seen = 0  # the index of the last alarm transition taken
         self.log = structlog.get_logger("phplc.opcua")
         unsecured = "None" in oc.security_policies
         users_file = Path(paths["users_file"])
@@ -150,9 +205,8 @@ class ServerProcess:
         self.send(("ready", self.port))
         try:
             while not self._stopping:
-                # A timer, not the socket, wakes us: a process asleep on the socket would be woken by the scan's
-                # send, and the kernel then often runs it at once on the scan's core (82 µs p50, 4.8 ms p99 per
-                # publish, measured, against 10 µs for the pickle and the send alone).
+                # A timer wakes us, not the scan: a process woken by the scan (a datagram, tried first) was often
+                # run at once on the scan's core (82 µs p50, 4.8 ms p99 per publish, measured).
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._wake.wait(), self.poll_s)
                 self._take()
@@ -178,29 +232,26 @@ class ServerProcess:
         while self._transitions:
             ts_ns, alarms = self._transitions.popleft()
             await self._alarm_events(alarms, datetime.fromtimestamp(ts_ns / 1e9, UTC))
+        self.c[TRANSITIONS_ACK] = self._transitions_seen  # the scan's side may forget them now
 
     # -- the channels ----------------------------------------------------------------------------------------------
     def _take(self) -> None:
-        """Drain the queued records: the latest is served, every alarm transition is kept (bounded)."""
-        got = False
-        while True:
-            try:
-                data = self.rec_sock.recv(1 << 16)
-            except (BlockingIOError, InterruptedError):
-                break
-            seq, ts_ns, rec, transitions = pickle.loads(data)
-            k = self._received % TIMING_WINDOW
-            self._lat[k], self._exe[k] = rec["lat_ms"], rec["exec_ms"]
-            self._received += 1
-            for tr in transitions:
-                if len(self._transitions) >= ALARM_BACKLOG:
-                    self._transitions.popleft()
-                    self.c[TRANSITIONS_DROPPED] += 1
-                self._transitions.append(tr)
-            self._rec, self._seq, self._ts_ns = rec, seq, ts_ns
-            got = True
-        if got:
-            self.c[RECEIVED] = self._received
+        """The latest record, if new: it is served, the alarm transitions it carries that are new are kept."""
+        data = self.slot.read(self._seq)
+        if data is None:
+            return
+        seq, ts_ns, rec, transitions = pickle.loads(data)
+        if seq == self._seq:
+            return
+        k = self._received % TIMING_WINDOW
+        self._lat[k], self._exe[k] = rec["lat_ms"], rec["exec_ms"]
+        self._received += 1
+        for index, tr_ns, alarms in transitions:
+            if index > self._transitions_seen:
+                self._transitions.append((tr_ns, alarms))
+                self._transitions_seen = index
+        self._rec, self._seq, self._ts_ns = rec, seq, ts_ns
+        self.c[RECEIVED] = self._received
 
     def _control(self) -> None:
         try:
