@@ -98,7 +98,6 @@ def one_run(port: int, work: Path, duration: float, subscribed: bool) -> dict[st
             got = json.loads(client.stdout.readline())
             out["changes_per_scan"] = got["changes"] / stats["scans"]
             out["updates_per_scan"] = svc.opcua.updates / svc.opcua.published
-            out["dropped_per_scan"] = svc.opcua.dropped / svc.opcua.published
             pub = sorted(publish_s)
             out["publish_p50_us"] = pub[len(pub) // 2] * 1e6
             out["publish_p99_us"] = pub[int(0.99 * (len(pub) - 1))] * 1e6
@@ -133,7 +132,6 @@ def run(quick: bool = False) -> dict[str, float]:
     out["opcua_subscribed_variables"] = sub[0]["subscribed"]
     out["opcua_changes_per_scan"] = statistics.median(r["changes_per_scan"] for r in sub)
     out["opcua_updates_per_scan"] = statistics.median(r["updates_per_scan"] for r in sub)
-    out["opcua_dropped_per_scan"] = statistics.median(r["dropped_per_scan"] for r in sub)
     out["opcua_publish_p50_us"] = statistics.median(r["publish_p50_us"] for r in sub)
     out["opcua_publish_p99_us"] = statistics.median(r["publish_p99_us"] for r in sub)
     out["opcua_update_p50_us"] = statistics.median(r["update_p50_us"] for r in sub)
