@@ -224,12 +224,14 @@ class OpcUaServer:
             self.engine.event(float(rec["t"]) if rec else 0.0, "opcua_server_died", exitcode=code)
 
     def _log_line(self, level: str, fields: dict[str, Any]) -> None:
+        """A structlog event of the server's process, through this process's pipeline (journal, /log)."""
         fields.pop("level", None)
         fields.pop("plant", None)
         event = str(fields.pop("event", "opcua"))
-        getattr(self.log, level if level in ("debug", "info", "warning", "error", "critical") else "info")(
-            event, **fields
-        )
+        method = {"exception": "error", "warn": "warning"}.get(level, level)
+        if method not in ("debug", "info", "warning", "error", "critical"):
+            method = "info"
+        getattr(self.log, method)(event, **fields)
 
     def _answer(self, wid: int, user: str | None, new: dict[str, float]) -> None:
         """Decide a write request the server's process found well-typed from an operator; post it if valid."""

@@ -163,9 +163,9 @@ class ServerProcess:
         self.points = [
             *points(cfg),
             Point("Status", "latency_p99", "double", lambda r: (self._p99[0], "Good"),
-                  f"scan wake-up latency, p99 over the last {TIMING_WINDOW} scans", "ms"),
+                  f"scan wake-up latency, p99 over the last {TIMING_WINDOW} records served", "ms"),
             Point("Status", "exec_p99", "double", lambda r: (self._p99[1], "Good"),
-                  f"scan execution time, p99 over the last {TIMING_WINDOW} scans", "ms"),
+                  f"scan execution time, p99 over the last {TIMING_WINDOW} records served", "ms"),
         ]  # fmt: skip
         self._lat = [math.nan] * TIMING_WINDOW
         self._exe = [math.nan] * TIMING_WINDOW
