@@ -791,17 +791,15 @@ def test_an_x509_session_on_an_unsecured_channel_can_do_nothing(rig: Rig, pki: d
 def test_the_record_slot_gives_the_latest_whole_record_or_nothing() -> None:
     """The scan's hand-off: the latest record, newer than the one the reader has; a torn copy (the writer lapped
     the reader) is refused by its CRC, not served; a record too large for a buffer is refused to the writer."""
-    import multiprocessing
+    from phplc.ops.opcua_shared import SLOT_BYTES, Shared
 
-    from phplc.ops.opcua_server import SLOT_BYTES, RecordSlot
-
-    slot = RecordSlot(multiprocessing.get_context("spawn"))
+    slot = Shared.create().slot
     assert slot.read(0) is None  # nothing yet
     assert slot.write(1, b"first") and slot.read(0) == b"first" and slot.read(1) is None
     assert slot.write(2, b"second") and slot.write(3, b"third")  # the reader skipped 2: it gets the latest
     assert slot.read(1) == b"third"
     current = int(slot.hdr[0])
-    slot.mem[current * SLOT_BYTES] ^= 0xFF  # as if overwritten during the copy
+    slot.data[current * SLOT_BYTES] ^= 0xFF  # as if overwritten during the copy
     assert slot.read(1) is None
     assert slot.write(4, b"fourth") and slot.read(3) == b"fourth"
     assert not slot.write(5, b"x" * (SLOT_BYTES + 1)) and slot.read(4) is None

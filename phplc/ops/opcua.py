@@ -1,8 +1,8 @@
 """The OPC UA server of one controller, hosted in a process of its own so that its work never holds the scan's GIL.
 
-``opcua_space`` says what the address space holds, ``opcua_server`` runs asyncua in the spawned process; this is the
+``opcua_space`` says what the address space holds, ``opcua_server`` runs asyncua in the server's process; this is the
 controller's side. The scan's part is ``publish``: it pickles the part of the /scan record the address space reads
-into a shared-memory slot (``opcua_server.RecordSlot``), about 10 µs, no lock, no system call, never a wait; the
+into a shared-memory slot (``opcua_shared.RecordSlot``), about 10 µs, no lock, no system call, never a wait; the
 server takes the latest when it looks, a slow one skips records. The alarm transitions not yet acknowledged by the
 server (at most ``ALARM_BACKLOG``) ride on every record, so none is lost to a skipped one. (Hosted on a thread of
 this process instead, the server's update, 1.6 ms p50 and 3.3 ms p99 a scan of asyncua Python, held the GIL the
@@ -21,7 +21,10 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import os
 import pickle
+import subprocess
+import sys
 import threading
 import time
 from collections import deque
@@ -32,8 +35,9 @@ import structlog
 
 from ..config import Config
 from ..control.safety import Mode
-from . import opcua_server as child
+from . import opcua_shared as shared
 from .opcua_security import UsersFileError, read_users
+from .opcua_server import ENTRY
 from .opcua_space import ALARM_BACKLOG, slim
 from .operator import RequestRefused, check_request, post_request
 
@@ -76,10 +80,10 @@ class OpcUaServer:
                 f"opcua: no users in {self.users_file} and allow_anonymous is off, so nobody could log in: "
                 f"add one with `phplc opcua-user add NAME --file {self.users_file}`"
             )
-        self._ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no copy of the scan's threads
-        self._counters: Any = self._ctx.RawArray("d", child.SLOTS)
-        self._slot = child.RecordSlot(self._ctx)
-        self._proc: Any = None
+        self._shared = shared.Shared.create()
+        self._counters = self._shared.counters
+        self._slot = self._shared.slot
+        self._proc: subprocess.Popen[bytes] | None = None
         self._ctl: Any = None
         self._send_lock = threading.Lock()
         self._listener: threading.Thread | None = None
@@ -108,7 +112,7 @@ class OpcUaServer:
                 pending.popleft()
                 self.transitions_dropped += 1
             pending.append((self._transitions, ts_ns, alarms))
-        acked = self._counters[child.TRANSITIONS_ACK]
+        acked = self._counters[shared.TRANSITIONS_ACK]
         while pending and pending[0][0] <= acked:
             pending.popleft()
         msg = (self.published, ts_ns, slim(rec), tuple(pending))
@@ -122,35 +126,35 @@ class OpcUaServer:
     @property
     def updates(self) -> int:
         """Records written into the address space (the rest were superseded first)."""
-        return self._counter(child.UPDATES)
+        return self._counter(shared.UPDATES)
 
     @property
     def served(self) -> int:
         """``published`` when the record last written into the address space was handed over."""
-        return self._counter(child.SERVED)
+        return self._counter(shared.SERVED)
 
     @property
     def writes(self) -> int:
-        return self._counter(child.WRITES)
+        return self._counter(shared.WRITES)
 
     @property
     def refused(self) -> int:
-        return self._counter(child.REFUSED)
+        return self._counter(shared.REFUSED)
 
     @property
     def logins_refused(self) -> int:
-        return self._counter(child.LOGINS_REFUSED)
+        return self._counter(shared.LOGINS_REFUSED)
 
     @property
     def certificates_refused(self) -> int:
-        return self._counter(child.CERTS_REFUSED)
+        return self._counter(shared.CERTS_REFUSED)
 
     @property
     def update_s(self) -> list[float]:
         """How long the server took per record, the last TIMING_WINDOW (s)."""
-        n = self._counter(child.UPDATE_N)
-        window = child.SLOTS - child.COUNTERS
-        return [float(x) for x in self._counters[child.COUNTERS : child.COUNTERS + min(n, window)]]
+        n = self._counter(shared.UPDATE_N)
+        window = shared.SLOTS - shared.COUNTERS
+        return [float(x) for x in self._counters[shared.COUNTERS : shared.COUNTERS + min(n, window)]]
 
     @property
     def pid(self) -> int | None:
@@ -160,18 +164,23 @@ class OpcUaServer:
     def start(self, timeout_s: float = 60.0) -> int:
         """Spawn the server's process and wait until it listens; returns the bound port. A bind or certificate
         failure, or no answer within ``timeout_s``, raises OSError (the process is then ended)."""
-        ctl, ctl_child = self._ctx.Pipe()
+        ctl, ctl_child = multiprocessing.Pipe()
         paths = {
             "state_dir": str(self.state_dir),
             "users_file": str(self.users_file),
             "trust_dir": str(self.trust_dir),
             "application_uri": self.application_uri,
         }
-        args = (self.cfg, paths, self._slot, ctl_child, self._counters)
-        proc = self._ctx.Process(target=child.main, args=args, name="phplc-opcua", daemon=True)
-        proc.start()
-        ctl_child.close()  # the process has its own copy: a dead process is then an EOF here
-        self._proc, self._ctl = proc, ctl
+        fds = (ctl_child.fileno(), self._shared.fd)
+        # A fresh interpreter (no copy of the scan's threads), importing phplc from where this process does.
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c", ENTRY, *map(str, fds)], pass_fds=fds, env=env, stdin=subprocess.DEVNULL
+        )
+        ctl_child.close()  # the process has its own copies: a dead process is then an EOF here
+        os.close(self._shared.fd)
+        self._ctl = ctl
+        self._send(("init", self.cfg, paths))
         try:
             self.port = self._wait_ready(timeout_s)
         except BaseException:
@@ -191,8 +200,7 @@ class OpcUaServer:
             try:
                 msg = self._ctl.recv()
             except EOFError:
-                self._proc.join(2.0)
-                code = self._proc.exitcode
+                code = self._exitcode(2.0)
                 raise OSError(f"opcua: the server's process exited at start (exit code {code})") from None
             if msg[0] == "log":
                 self._log_line(msg[1], msg[2])
@@ -217,8 +225,7 @@ class OpcUaServer:
                 self.log.error("opcua_host_error", error=str(exc))
         self.alive = False
         if not self._stopping:
-            self._proc.join(2.0)
-            code = self._proc.exitcode
+            code = self._exitcode(2.0)
             self.log.error("opcua_server_died", exitcode=code)
             rec = self._rec
             self.engine.event(float(rec["t"]) if rec else 0.0, "opcua_server_died", exitcode=code)
@@ -272,15 +279,21 @@ class OpcUaServer:
             writes=self.writes,
             refused=self.refused,
             alarm_transitions_dropped=self.transitions_dropped,
-            exitcode=self._proc.exitcode,
+            exitcode=self._exitcode(0.0),
         )
         self._ctl.close()
         self._proc = None
 
+    def _exitcode(self, wait_s: float) -> int | None:
+        """The process's exit status (negative: the signal that ended it), waiting at most ``wait_s``."""
+        assert self._proc is not None
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._proc.wait(wait_s)
+        return self._proc.returncode
+
     def _end_process(self, timeout_s: float) -> None:
-        proc = self._proc
-        proc.join(timeout_s)
-        if proc.is_alive():  # it ignores SIGTERM (the controller stops it), so: SIGKILL
+        if self._exitcode(timeout_s) is None:  # it ignores SIGTERM (the controller stops it), so: SIGKILL
             self.log.warning("opcua_server_killed", after_s=timeout_s)
-            proc.kill()
-            proc.join(5.0)
+            assert self._proc is not None
+            self._proc.kill()
+            self._exitcode(5.0)

@@ -2,18 +2,21 @@
 interpreter's GIL, so that its Python work (asyncua deep-copies every value for every monitored item, encodes and
 encrypts in Python: 1.6 ms p50, 3.3 ms p99 per scan measured in the scan's process) never delays a scan.
 
-``main`` is the process's entry (``opcua.OpcUaServer`` spawns it). Two channels to the controller's process:
+``main`` is the process's entry (``opcua.OpcUaServer`` starts it). Two channels to the controller's process:
 
 - records: a ``RecordSlot`` in shared memory holding the latest pickled ``(seq, log_time_ns, slim record, alarm
   transitions)``. The scan overwrites it (no system call, so it never lets go of the GIL mid-scan); the server
   reads it every quarter period, so subscriptions see a data change per scan and a slow server skips records, it
   never queues them. Alarm transitions are repeated in every record until the server acknowledges them.
-- control: a ``multiprocessing`` pipe. Up: ``("ready", port)`` or ``("failed", kind, message)`` once, then
+- control: a ``multiprocessing`` connection. Down: ``("init", config, paths)`` first, then ``("answer", id,
+  status | None, reason)`` and ``("stop",)``; up: ``("ready", port)`` or ``("failed", kind, message)`` once, then
   ``("log", level, fields)`` (structlog events, logged by the controller's pipeline) and ``("write", id, user,
-  request)``; down: ``("answer", id, status | None, reason)`` and ``("stop",)``. The controller decides a write
+  request)``. The controller decides a write
   (``check_request``, ``post_request``) and answers; the client's answer waits for it, the scan does not.
 
-Counters live in a shared ``RawArray`` of doubles (indices below), written here, read by the controller.
+Counters and the record slot live in a mapping both processes share (``opcua_shared``). The process is started with
+``subprocess`` (``ENTRY``), not ``multiprocessing``: spawn would re-run the main script of the controller's process,
+which breaks any script that starts a service without an ``if __name__ == "__main__"`` guard.
 """
 
 from __future__ import annotations
@@ -27,10 +30,10 @@ import pickle
 import signal
 import threading
 import time
-import zlib
 from collections import deque
 from collections.abc import Mapping, MutableMapping, Sequence
 from datetime import UTC, datetime
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -39,77 +42,40 @@ import structlog
 from ..config import Config
 from ..engine.timing import p99
 from .opcua_security import TrustedClients, UserManager, ensure_server_certificate
+from .opcua_shared import (
+    CERTS_REFUSED,
+    COUNTERS,
+    LOGINS_REFUSED,
+    RECEIVED,
+    REFUSED,
+    SERVED,
+    TRANSITIONS_ACK,
+    UPDATE_N,
+    UPDATES,
+    WRITES,
+    RecordSlot,
+    Shared,
+)
 from .opcua_space import MODE_WRITES, NAMESPACE, POLICY_TYPES, SEVERITY, UNECE, UNITS_URI, Point, points
 from .operator import TIMING_WINDOW
-
-# Counter slots of the shared array; after them, a ring of TIMING_WINDOW update durations (s) indexed by UPDATE_N.
-UPDATES, SERVED, WRITES, REFUSED, LOGINS_REFUSED, CERTS_REFUSED, RECEIVED, TRANSITIONS_ACK, UPDATE_N = range(9)
-COUNTERS = 9
-SLOTS = COUNTERS + TIMING_WINDOW
-#: The largest pickled record the slot holds (a record is ~0.7 kB; a larger one is dropped, counted).
-SLOT_BYTES = 1 << 16
-_CUR, _SEQ, _LEN, _CRC = 0, 1, 2, 4  # the slot's header: current buffer, last seq, length and CRC per buffer
-
-
-class RecordSlot:
-    """The latest record, in shared memory, written by the scan and read by the server without a lock.
-
-    Two buffers: the writer fills the one not current, then flips ``_CUR``; the reader copies the current one and
-    checks its CRC-32, so a read the writer lapped (two publishes during one copy of a few µs) or saw out of order
-    (a weakly ordered CPU) is skipped until the next look, never used."""
-
-    def __init__(self, ctx: Any) -> None:
-        self.mem = ctx.RawArray("B", 2 * SLOT_BYTES)
-        self.hdr = ctx.RawArray("d", 6)
-        self._view: memoryview | None = None
-
-    def __getstate__(self) -> dict[str, Any]:  # passed to the spawned process with its arrays, not the view
-        return {"mem": self.mem, "hdr": self.hdr}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.mem, self.hdr, self._view = state["mem"], state["hdr"], None
-
-    def _buffer(self) -> memoryview:
-        if self._view is None:
-            self._view = memoryview(self.mem).cast("B")
-        return self._view
-
-    def write(self, seq: int, data: bytes) -> bool:
-        n = len(data)
-        if n > SLOT_BYTES:
-            return False
-        hdr = self.hdr
-        buf = 1 - int(hdr[_CUR])
-        start = buf * SLOT_BYTES
-        self._buffer()[start : start + n] = data
-        hdr[_LEN + buf] = n
-        hdr[_CRC + buf] = zlib.crc32(data)
-        hdr[_CUR] = buf
-        hdr[_SEQ] = seq
-        return True
-
-    def read(self, seen: int) -> bytes | None:
-        """The latest record's bytes if it is newer than ``seen`` (a seq) and whole, else None."""
-        hdr = self.hdr
-        if int(hdr[_SEQ]) == seen:
-            return None
-        buf = int(hdr[_CUR])
-        n = int(hdr[_LEN + buf])
-        start = buf * SLOT_BYTES
-        data = bytes(self._buffer()[start : start + n])
-        return data if n and zlib.crc32(data) == int(hdr[_CRC + buf]) else None
-
 
 #: How long a client's write waits for the controller's answer before it is refused with BadTimeout.
 ANSWER_TIMEOUT_S = 5.0
 
 
-def main(cfg: Config, paths: Mapping[str, str], slot: RecordSlot, ctl: Any, counters: Any) -> None:
-    """The spawned process: serve until told to stop or until the controller's end of the pipe closes."""
+#: The command line of the server's process (``opcua.OpcUaServer.start``): its two inherited descriptors.
+ENTRY = "import sys; from phplc.ops.opcua_server import main; main(int(sys.argv[1]), int(sys.argv[2]))"
+
+
+def main(ctl_fd: int, shm_fd: int) -> None:
+    """The server's process: its config comes first on the control pipe; serve until told to stop or until the
+    controller's end of the pipe closes."""
     # The controller stops us (a message, or its pipe closing when it exits): a Ctrl-C or a SIGTERM sent to the
     # whole group must not kill the server before the controller has written its safe outputs and logged.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    ctl = Connection(ctl_fd)
+    shared = Shared(shm_fd)
     send = _Sender(ctl)
     structlog.configure(
         processors=[structlog.processors.add_log_level, send.log],
@@ -117,7 +83,11 @@ def main(cfg: Config, paths: Mapping[str, str], slot: RecordSlot, ctl: Any, coun
         cache_logger_on_first_use=False,
     )
     logging.getLogger("asyncua").setLevel(logging.ERROR)  # its per-request INFO/WARNING lines; ours say why
-    asyncio.run(ServerProcess(cfg, paths, slot, ctl, counters, send).run())
+    try:
+        _, cfg, paths = ctl.recv()
+    except EOFError:
+        return
+    asyncio.run(ServerProcess(cfg, paths, shared.slot, ctl, shared.counters, send).run())
 
 
 class _Sender:
