@@ -172,10 +172,10 @@ class OpcUaServer:
             "application_uri": self.application_uri,
         }
         fds = (ctl_child.fileno(), self._shared.fd)
-        # A fresh interpreter (no copy of the scan's threads), importing phplc from where this process does.
+        # A fresh interpreter (no copy of the scan's threads) importing phplc from where this one does (-P: no cwd).
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", ENTRY, *map(str, fds)], pass_fds=fds, env=env, stdin=subprocess.DEVNULL
+            [sys.executable, "-P", "-c", ENTRY, *map(str, fds)], pass_fds=fds, env=env, stdin=subprocess.DEVNULL
         )
         ctl_child.close()  # the process has its own copies: a dead process is then an EOF here
         os.close(self._shared.fd)
