@@ -2,8 +2,9 @@
 
 ``opcua_space`` says what the address space holds, ``opcua_server`` runs asyncua in the server's process; this is the
 controller's side. The scan's part is ``publish``: it pickles the part of the /scan record the address space reads
-into a shared-memory slot (``opcua_shared.RecordSlot``), about 10 µs, no lock, no system call, never a wait; the
-server takes the latest when it looks, a slow one skips records. The alarm transitions not yet acknowledged by the
+into a shared-memory slot (``opcua_shared.RecordSlot``): no lock, no system call, never a wait (~5 µs alone, 44–60
+µs p50 in the running controller, cold after the period's sleep; docs/opcua.md). The server takes the latest when
+it looks, a slow one skips records. The alarm transitions not yet acknowledged by the
 server (at most ``ALARM_BACKLOG``) ride on every record, so none is lost to a skipped one. (Hosted on a thread of
 this process instead, the server's update, 1.6 ms p50 and 3.3 ms p99 a scan of asyncua Python, held the GIL the
 woken scan needed: latency p99 1.36 → 1.72 ms, exec p99 2.01 → 2.87 ms with a
