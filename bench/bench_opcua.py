@@ -1,6 +1,8 @@
 """The OPC UA server's cost on the scan path: the real-time scan's p99 latency and execution time with the server
 off, and on with a client (another process, bench/opcua_client.py) subscribed to every variable at the scan
-period over Basic256Sha256 — interleaved rounds, side by side, against one emulator process."""
+period over Basic256Sha256 — interleaved rounds, side by side, against one emulator process. The server runs in
+its own process (phplc/ops/opcua_server.py): ``update_*`` is its work per record there, ``publish_*`` the scan's
+hand-off."""
 
 from __future__ import annotations
 

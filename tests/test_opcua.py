@@ -416,7 +416,7 @@ def test_endpoints_are_encrypted_only_and_none_or_anonymous_is_refused(rig: Rig,
             await connect(rig.port, pki, password="wrong")
 
     run(body())
-    assert rig.svc.opcua is not None and rig.svc.opcua.users.refused >= 2
+    assert rig.svc.opcua is not None and rig.svc.opcua.logins_refused >= 2
 
 
 def test_untrusted_client_certificate_is_refused_until_trusted(rig: Rig, pki: dict[str, Any]) -> None:
@@ -457,21 +457,85 @@ def test_anonymous_when_allowed_is_read_only(
 
 
 # -- the scan's side --------------------------------------------------------------------------------------------
-def test_the_scan_never_waits_for_the_opcua_server(rig: Rig) -> None:
+def test_the_scan_never_waits_for_the_opcua_server(rig: Rig, pki: dict[str, Any]) -> None:
+    """The server's process stopped (SIGSTOP) while the scan runs on and an alarm is raised and cleared: the scans
+    do not wait, the stalled records are superseded (not queued), and both alarm events still arrive."""
     opcua = rig.svc.opcua
-    assert opcua is not None
+    assert opcua is not None and opcua.pid is not None
+    events: list[Any] = []
+
+    class Handler:
+        def event_notification(self, ev: Any) -> None:
+            events.append(ev)
+
+    async def body() -> None:
+        c = await connect(rig.port, pki, user=VIEWER)
+        try:
+            sub = await c.create_subscription(rig.svc.cfg.scan.period_s * 1000, Handler())
+            await sub.subscribe_events(c.get_node(ua.NodeId("pilot", 2)), ua.ObjectIds.AlarmConditionType)
+            await asyncio.to_thread(rig.scan, 2)
+            await asyncio.to_thread(rig.wait_served, 1)
+            updates = opcua.updates
+            faults = FaultRegisters(rig.svc.cfg.devices[0].port)
+            os.kill(opcua.pid, signal.SIGSTOP)  # the server's process can no longer run
+            try:
+                t0 = time.monotonic()
+                await asyncio.to_thread(rig.scan, 20)
+                faults.sensor("ph", SensorFault.NAN)
+                await asyncio.to_thread(rig.scan, 2)
+                faults.clear()
+                await asyncio.to_thread(rig.scan, 28)
+                assert time.monotonic() - t0 < 30
+                assert opcua.published == 52 and opcua.updates == updates  # handed over, nothing taken yet
+                assert any("bad_ph" in r["alarms"] for r in rig.records[-30:])
+                assert "bad_ph" not in rig.records[-1]["alarms"]
+            finally:
+                os.kill(opcua.pid, signal.SIGCONT)
+                faults.close()
+            await asyncio.to_thread(rig.scan)
+            await asyncio.to_thread(rig.wait_served, 52)
+            assert opcua.updates <= updates + 3  # the stalled records were superseded, not queued
+            deadline = time.monotonic() + 10
+            while len(ph := [e for e in events if e.ConditionName == "bad_ph"]) < 2:
+                assert time.monotonic() < deadline, events
+                await asyncio.sleep(0.02)
+            assert [e.Message.Text for e in ph] == ["bad_ph raised", "bad_ph cleared"]  # no transition lost
+        finally:
+            await c.disconnect()
+
+    run(body())
+
+
+def test_a_dead_opcua_server_is_logged_and_the_scan_goes_on(rig: Rig) -> None:
+    opcua = rig.svc.opcua
+    assert opcua is not None and opcua.pid is not None
     rig.scan(2)
-    stalled = threading.Event()
-    blocker = threading.Thread(target=opcua.call, args=(lambda: (time.sleep(2.0), stalled.set()),), daemon=True)
-    blocker.start()
-    time.sleep(0.1)  # the server's loop is now blocked
-    updates = opcua.updates
-    rig.scan(50)
-    assert not stalled.is_set()  # 50 scans while the server could not run
-    assert opcua.published == 52 and opcua.updates == updates  # handed over, nothing taken yet
-    blocker.join(10)
-    rig.wait_served(51)
-    assert opcua.updates <= updates + 2  # the stalled records were superseded, not queued
+    os.kill(opcua.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while opcua.alive:
+        assert time.monotonic() < deadline, "the death was not noticed"
+        time.sleep(0.01)
+    rec = rig.scan(5)  # the controller scans on
+    assert rec["scan"] == 6 and rec["x"]["comm_ok"]
+    t0 = time.monotonic()
+    summary = rig.stop()
+    assert time.monotonic() - t0 < 10
+    events = [m.data for m in iter_messages(summary.files[0], topics=["/events"])]
+    died = [e for e in events if e["kind"] == "opcua_server_died"]
+    assert len(died) == 1 and died[0]["exitcode"] == -signal.SIGKILL
+
+
+def test_stop_is_bounded_when_the_server_hangs(rig: Rig) -> None:
+    opcua = rig.svc.opcua
+    assert opcua is not None and opcua.pid is not None
+    rig.scan(2)
+    pid = opcua.pid
+    os.kill(pid, signal.SIGSTOP)  # a hung server: it will not answer "stop"
+    t0 = time.monotonic()
+    opcua.stop(timeout_s=1.0)
+    assert time.monotonic() - t0 < 8
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # ended (killed, then reaped)
 
 
 def test_off_by_default_and_a_clear_error_without_asyncua(
@@ -632,3 +696,110 @@ def test_none_when_configured_is_an_unsecured_endpoint(
         run(body())
     finally:
         r.stop()
+
+
+async def _x509_on_an_unsecured_channel(port: int, pki: dict[str, Any], *, keep: bool = False) -> Client:
+    """Activate a session with the operator's X.509 user token, correctly signed, on an unsecured channel."""
+    from asyncua.crypto import uacrypto
+
+    url = f"opc.tcp://127.0.0.1:{port}/phplc/"
+    c = Client(url, timeout=10)
+    await c.connect_socket()
+    await c.send_hello()
+    await c.open_secure_channel()
+    try:
+        params = ua.CreateSessionParameters(
+            ClientDescription=ua.ApplicationDescription(ApplicationUri=CLIENT_URI),
+            EndpointUrl=url,
+            SessionName="x509-none",
+            ClientNonce=os.urandom(32),
+            RequestedSessionTimeout=60000,
+        )
+        created = await c.uaclient.create_session(params)
+        key = await uacrypto.load_private_key(str(pki["user"].key))
+        server_cert = (pki["server_state"] / "server-cert.der").read_bytes()
+        signature = ua.SignatureData(
+            Algorithm="http://www.w3.org/2001/04/xmldsig-more#rsa-sha256",
+            # the challenge: the server's certificate (not sent on this channel) and the session's nonce
+            Signature=uacrypto.sign_sha256(key, server_cert + created.ServerNonce),
+        )
+        token = ua.X509IdentityToken(PolicyId="certificate", CertificateData=pki["user"].der)
+        await c.uaclient.activate_session(
+            ua.ActivateSessionParameters(UserIdentityToken=token, UserTokenSignature=signature)
+        )
+    except BaseException:
+        c.disconnect_socket()
+        raise
+    if not keep:
+        c.disconnect_socket()
+    return c
+
+
+def test_an_x509_user_token_is_refused_when_none_is_configured(
+    make_emulator: EmulatorFactory, tmp_path: Path, pki: dict[str, Any]
+) -> None:
+    """With an unsecured endpoint configured, X.509 user tokens are neither offered nor accepted: asyncua would
+    take one on the unsecured channel (the user's key proven, the session in clear)."""
+    r = make_rig(make_emulator, tmp_path, pki, security_policies=["None", "Basic256Sha256"])
+    try:
+        r.scan(2)
+
+        async def body() -> None:
+            c = Client(f"opc.tcp://127.0.0.1:{r.port}/phplc/", timeout=10)
+            endpoints = await c.connect_and_get_server_endpoints()
+            tokens = {t.TokenType for e in endpoints for t in e.UserIdentityTokens}
+            assert tokens == {ua.UserTokenType.UserName}
+            with pytest.raises(ua.uaerrors.BadIdentityTokenRejected):
+                await _x509_on_an_unsecured_channel(r.port, pki)
+            with pytest.raises(ua.UaError):  # nor on an encrypted channel
+                await connect(r.port, pki, user_cert=True)
+
+        run(body())
+    finally:
+        r.stop()
+
+
+def test_an_x509_session_on_an_unsecured_channel_can_do_nothing(rig: Rig, pki: dict[str, Any]) -> None:
+    """Without a None endpoint (the default), asyncua still opens an unsecured channel (for discovery) and activates
+    a session on it with an X.509 user token; every request of that session is then refused."""
+    rig.scan(2)
+    rig.wait_served(1)
+
+    async def body() -> None:
+        c = await _x509_on_an_unsecured_channel(rig.port, pki, keep=True)
+        try:
+            for call in (
+                node(c, "Status.scan_number").read_value,
+                node(c, "Control").get_children,
+                lambda: node(c, "Control.mode").write_value(ua.Variant("manual", ua.VariantType.String)),
+                lambda: c.create_subscription(100, None),
+            ):
+                with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+                    await call()
+        finally:
+            c.disconnect_socket()
+        c = await connect(rig.port, pki, user_cert=True)  # the same user on an encrypted channel: served
+        try:
+            assert await node(c, "Status.scan_number").read_value() == 1
+        finally:
+            await c.disconnect()
+
+    run(body())
+    assert rig.scan()["mode"] == "auto"
+
+
+def test_the_record_slot_gives_the_latest_whole_record_or_nothing() -> None:
+    """The scan's hand-off: the latest record, newer than the one the reader has; a torn copy (the writer lapped
+    the reader) is refused by its CRC, not served; a record too large for a buffer is refused to the writer."""
+    from phplc.ops.opcua_shared import SLOT_BYTES, Shared
+
+    slot = Shared.create().slot
+    assert slot.read(0) is None  # nothing yet
+    assert slot.write(1, b"first") and slot.read(0) == b"first" and slot.read(1) is None
+    assert slot.write(2, b"second") and slot.write(3, b"third")  # the reader skipped 2: it gets the latest
+    assert slot.read(1) == b"third"
+    current = int(slot.hdr[0])
+    slot.data[current * SLOT_BYTES] ^= 0xFF  # as if overwritten during the copy
+    assert slot.read(1) is None
+    assert slot.write(4, b"fourth") and slot.read(3) == b"fourth"
+    assert not slot.write(5, b"x" * (SLOT_BYTES + 1)) and slot.read(4) is None
