@@ -125,7 +125,10 @@ def run(quick: bool = False) -> dict[str, float]:
     out: dict[str, float] = {}
     for subscribed, tag in ((False, "off"), (True, "subscribed")):
         for key in ("latency_p99_us", "exec_p99_us"):
-            out[f"opcua_scan_{key.removesuffix('_us')}_us_{tag}"] = statistics.median(r[key] for r in runs[subscribed])
+            values = [r[key] for r in runs[subscribed]]
+            out[f"opcua_scan_{key.removesuffix('_us')}_us_{tag}"] = statistics.median(values)
+            # the rounds' own spread in one condition: the noise a difference between the conditions is judged by
+            out[f"opcua_scan_{key.removesuffix('_us')}_us_{tag}_spread"] = max(values) - min(values)
     sub = runs[True]
     out["opcua_scan_p99_us_off"] = out["opcua_scan_latency_p99_us_off"]
     out["opcua_scan_p99_us_subscribed"] = out["opcua_scan_latency_p99_us_subscribed"]
