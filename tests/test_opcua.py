@@ -387,19 +387,8 @@ def test_endpoints_are_encrypted_only_and_none_or_anonymous_is_refused(rig: Rig,
         tokens = {t.TokenType for e in endpoints for t in e.UserIdentityTokens}
         assert ua.UserTokenType.Anonymous not in tokens
         # A session on an unsecured channel, password in clear (asyncua's server would open one): refused.
-        c = Client(url, timeout=10)
-        await c.connect_socket()
-        await c.send_hello()
-        await c.open_secure_channel()
+        c, _ = await _unsecured_session(url, "none")
         try:
-            params = ua.CreateSessionParameters(
-                ClientDescription=ua.ApplicationDescription(ApplicationUri=CLIENT_URI),
-                EndpointUrl=url,
-                SessionName="none",
-                ClientNonce=os.urandom(32),
-                RequestedSessionTimeout=60000,
-            )
-            await c.uaclient.create_session(params)
             token = ua.UserNameIdentityToken(PolicyId="username", UserName=OPERATOR, Password=PASSWORD.encode())
             with pytest.raises(ua.uaerrors.BadUserAccessDenied):
                 await c.uaclient.activate_session(ua.ActivateSessionParameters(UserIdentityToken=token))
@@ -698,11 +687,9 @@ def test_none_when_configured_is_an_unsecured_endpoint(
         r.stop()
 
 
-async def _x509_on_an_unsecured_channel(port: int, pki: dict[str, Any], *, keep: bool = False) -> Client:
-    """Activate a session with the operator's X.509 user token, correctly signed, on an unsecured channel."""
-    from asyncua.crypto import uacrypto
-
-    url = f"opc.tcp://127.0.0.1:{port}/phplc/"
+async def _unsecured_session(url: str, name: str) -> tuple[Client, Any]:
+    """A session created on an unsecured channel, not yet activated (asyncua's server opens one even without a
+    None endpoint); the socket is closed again if creating fails."""
     c = Client(url, timeout=10)
     await c.connect_socket()
     await c.send_hello()
@@ -711,11 +698,22 @@ async def _x509_on_an_unsecured_channel(port: int, pki: dict[str, Any], *, keep:
         params = ua.CreateSessionParameters(
             ClientDescription=ua.ApplicationDescription(ApplicationUri=CLIENT_URI),
             EndpointUrl=url,
-            SessionName="x509-none",
+            SessionName=name,
             ClientNonce=os.urandom(32),
             RequestedSessionTimeout=60000,
         )
-        created = await c.uaclient.create_session(params)
+        return c, await c.uaclient.create_session(params)
+    except BaseException:
+        c.disconnect_socket()
+        raise
+
+
+async def _x509_on_an_unsecured_channel(port: int, pki: dict[str, Any], *, keep: bool = False) -> Client:
+    """Activate a session with the operator's X.509 user token, correctly signed, on an unsecured channel."""
+    from asyncua.crypto import uacrypto
+
+    c, created = await _unsecured_session(f"opc.tcp://127.0.0.1:{port}/phplc/", "x509-none")
+    try:
         key = await uacrypto.load_private_key(str(pki["user"].key))
         server_cert = (pki["server_state"] / "server-cert.der").read_bytes()
         signature = ua.SignatureData(
