@@ -229,8 +229,10 @@ class Pid:
             raise ValueError(f"PID tracking_time must be positive, got {tracking_time!r}")
         if anti_windup not in ("back_calculation", "reset_feedback"):
             raise ValueError(f"PID anti_windup must be back_calculation or reset_feedback, got {anti_windup!r}")
-        # reset feedback's filter time: Ti, or Tt where there is no Ti (kp 0)
-        self.reset_time = (kp / ki if kp > 0.0 else tracking_time) if anti_windup == "reset_feedback" else None
+        # reset feedback's filter time: Ti, or Tt where there is no Ti (kp 0); no integral, nothing to wind up
+        self.reset_time: float | None = None
+        if anti_windup == "reset_feedback" and ki > 0.0:
+            self.reset_time = kp / ki if kp > 0.0 else tracking_time
         self.kp = float(kp)
         self.ki = float(ki)
         self.kd = float(kd)
@@ -376,7 +378,7 @@ class Pid:
             else:
                 out = hi if u > hi else lo
                 saturated = True
-                if self.reset_time is not None and self.ki > 0.0:
+                if self.reset_time is not None:
                     # Reset feedback, implicit: Ti·(I_k − I_{k−1})/dt = out − d − I_k.
                     k = dt / self.reset_time
                     integral = (self._integral + k * (out - d)) / (1.0 + k)

@@ -34,6 +34,7 @@ import numpy as np
 from ..config import Config, parse_config
 from ..control.curve import TitrationCurve
 from ..control.feedforward import kohlrausch_concentration
+from ..control.inner import ValveFeedforward
 from ..control.pid import tyreus_luyben
 from ..strategy_config import CharacterizerConfig, read_titration_csv
 
@@ -270,9 +271,8 @@ def tank_test_commands(cfg: Config, curve: TitrationCurve) -> tuple[float, float
     """
     h = cfg.strategy.hybrid
     s = min(max(curve.share_at(cfg.setpoint.value), 0.0), 1.0)
-    acid = h.valve_open_acid_pct_per_flow * (1.0 - s) * h.total_flow
-    base = h.valve_open_base_pct_per_flow * s * h.total_flow
-    return min(max(acid, 0.0), 100.0), min(max(base, 0.0), 100.0)
+    ff = ValveFeedforward(h.valve_open_acid_pct_per_flow, h.valve_open_base_pct_per_flow)
+    return ff.valves((1.0 - s) * h.total_flow, s * h.total_flow)
 
 
 def tank_time_s(cfg: Config, volume: float | None = None) -> float:
