@@ -1,14 +1,14 @@
 """``make commissioned``: commission every plant of the commissioning issue with ``phplc commission`` alone, from its
 lab titration, over Modbus TCP against the emulator serving it: config/commissioned/<plant>.toml.
 
-For each plant (the pilot and the three plants written for issue 21, config/plants/{acetic,phosphate,unbuffered}.toml)
-three commissionings: from the plant's own lab record (docs/plants/lab-titration-<plant>.csv), and from the record of
-a sample of another batch whose acid was 20 % stronger or 20 % weaker than the plant's feed
+For each plant (the pilot and the plants written for issue 21, config/plants/{acetic,phosphate,unbuffered,
+retrofit}.toml) three commissionings: from the plant's own lab record (docs/plants/lab-titration-<plant>.csv), and
+from the record of a sample of another batch whose acid was 20 % stronger or 20 % weaker than the plant's feed
 (``plant-emulator titrate --lab --set acid_line.feed_concentration_mol_l=…``, written to config/commissioned/lab/).
 The plant is commissioned as its file starts it (the tank at its initial pH, both valves closed: a plant before its
 first start-up; the valves are found closed and put back closed). Nothing else is given: the base
-config is config/emulator.toml (the I/O, the valves' compensation, the safety limits), every chemistry-dependent
-value comes from the curve, the relay tests and the tank test. The emulator listens on a port
+config is config/emulator.toml (the I/O, the safety limits), every plant-dependent value comes from the curve, the
+valve tests, the relay tests and the tank test. The emulator listens on a port
 the OS picks; the written config names the base config's port again (the port the config's users run it on).
 
 Then ``make experiments`` runs the commissioned set (config/experiments/commissioned/) on these configs.
@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from plant_emulator.tools.process import EmulatorProcess  # noqa: E402
 
-PLANTS = ("pilot", "acetic", "phosphate", "unbuffered")
+PLANTS = ("pilot", "acetic", "phosphate", "unbuffered", "retrofit")
 BATCHES = {"batch-stronger": 1.2, "batch-weaker": 0.8}
 BASE = ROOT / "config" / "emulator.toml"
 OUT = ROOT / "config" / "commissioned"

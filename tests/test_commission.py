@@ -449,9 +449,11 @@ def test_sigint_in_realtime_puts_the_valves_back(make_emulator: EmulatorFactory,
     set_valves(load_config(base))
     out = tmp_path / "tuned.toml"
     args = ["--config", str(base), "--titration", str(PILOT_CURVE), "--out", str(out), "--clock", "realtime"]
-    proc = commission_until(args, "waiting for the flow")
-    time.sleep(0.5)
-    assert holding(emu, "acid_valve_cmd") == 50.0  # the acid relay test is under way
+    proc = commission_until(args, "valve test: acid valve around")
+    deadline = time.monotonic() + 10.0
+    while holding(emu, "acid_valve_cmd") == FOUND["acid_valve_cmd"]:  # the valve test's first step is written
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 1, stderr
@@ -467,7 +469,7 @@ def test_a_relay_test_cut_by_the_link_is_repeated_once(make_emulator: EmulatorFa
         base = base_file(tmp_path, proxy.port)
         out = tmp_path / "tuned.toml"
         args = ["--config", str(base), "--titration", str(PILOT_CURVE), "--out", str(out), "--tank-test", "0"]
-        proc = commission_until(args, "acid loop: cycle 2 done")
+        proc = commission_until([*args, "--no-valve-test"], "acid loop: cycle 2 done")
         proxy.drop()  # every connection reset mid-test
         stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr[-3000:]

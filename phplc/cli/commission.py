@@ -30,17 +30,20 @@ from ..tools.commission import (
 )
 from ..tools.commission_session import RelayOptions, SessionError, SessionResult, run_session
 from ..tools.config_toml import render_toml
+from ..tools.valve_test import ValveSignature
 from ..version import package_version
 from .common import load_with_clock, report_config_error
 
 _CLI_DESCRIPTION = """\
 Commission the controller for a plant (docs/commissioning.md): read the lab titration of the plant's acid feed
-with its base feed (CSV base_ml,ph), relay-test both flow loops over the configured I/O (the emulator or a real
-PLC; `phplc autotune`'s test), and write a complete config whose characterizer is the lab curve, with the flow
-loops from Ku and Pu and the share loop from the curve; every derived value carries a comment saying what was
-measured. The valve commands are read before and written back after, whatever happens (SIGINT too).
-Exit 0: written; 1: a relay test aborted or did not oscillate (the valves put back); 2: usage: bad arguments,
-config or curve, a curve that does not cover the setpoint, I/O that does not answer (nothing written)."""
+with its base feed (CSV base_ml,ph), test each valve's play and resolution on its stem position readback,
+relay-test both flow loops over the configured I/O (the emulator or a real PLC; `phplc autotune`'s test), record
+the tank's response, and write a complete config whose characterizer is the lab curve, with the flow loops from Ku
+and Pu, the valves' compensation from their test and the share loop from the curve; every derived value carries
+a comment saying what was measured. The valve commands are read before and written back after, whatever happens
+(SIGINT too). Exit 0: written; 1: a test aborted, did not oscillate or a valve did not behave as one (the valves
+put back); 2: usage: bad arguments, config or curve, a curve that does not cover the setpoint, I/O that does not
+answer (nothing written)."""
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,6 +63,12 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         help="after the relay tests, hold the valves at the setpoint's share (the curve's) and record the tank "
         "this long, s, to measure its volume (0: none, keep strategy.model.tank_volume; default 1200, three "
         "residence times of a 5 L tank at 0.75 L/min)",
+    )
+    p.add_argument(
+        "--no-valve-test",
+        action="store_true",
+        help="no valve test (before the relay tests: steps and slow reversals of each valve read on its stem position "
+        "readback, for its play, resolution and lags): keep the base config's [valves] compensation",
     )
     p.add_argument("--json", action="store_true", help="print the derived values as JSON instead of a table")
 
@@ -108,6 +117,7 @@ def cmd_commission(args: argparse.Namespace) -> int:
                 args.max_duration,
                 tank_test_s=args.tank_test,
                 tank_valves=tank_test_commands(cfg, lab.curve),
+                valve_test=not args.no_valve_test,
             ),
             stop=stop,
             progress=lambda m: print(f"phplc commission: {m}", file=sys.stderr, flush=True),
@@ -124,7 +134,9 @@ def cmd_commission(args: argparse.Namespace) -> int:
             r = session.tank
             unit = cfg.strategy.model.flow_time_unit_s
             tank = fit_tank_volume(r.t_s, r.ph, r.acid_flow, r.base_flow, lab.curve, unit)
-        settings = derive(cfg, lab, relative_name(lab.path, out), session.ultimate() or None, session.cells, tank)
+        settings = derive(
+            cfg, lab, relative_name(lab.path, out), session.ultimate() or None, session.cells, tank, session.valve_tests
+        )
         text, expected = render(cfg, args, lab, settings, session)
         check_tuned(text, out, expected)
     except (CommissionError, ConfigError) as exc:  # the valves are back already: only the file is not written
@@ -153,6 +165,7 @@ def render(
         f"base config: {args.config}; lab titration: {lab.path} ({args.sample_ml:g} ml sample)",
         relays,
         "valves found at acid {:.2f} %, base {:.2f} %, and put back".format(*session.valves),
+        *([session.valve_test_note] if session.valve_test_note else []),
         "Method and keys: docs/commissioning.md. Check with `phplc check-config`, run with `phplc run`.",
         "",
     ]
@@ -178,6 +191,24 @@ def to_json(settings: list[Setting], session: SessionResult, out: Path) -> dict[
         "valves_found": list(session.valves),
         "cells": None if session.cells is None else list(session.cells),
         "relay": {loop: r.to_json() for loop, r in session.relays.items()},
+        "valve_test": {loop: valve_json(sig) for loop, sig in session.valve_tests.items()},
+    }
+
+
+def valve_json(sig: ValveSignature) -> dict[str, float]:
+    """One valve test's measurements (``--json``)."""
+    return {
+        "test_point_pct": sig.test_point_pct,
+        "reversal_down_pct": sig.reversal_down_pct,
+        "reversal_up_pct": sig.reversal_up_pct,
+        "jump_down_pct": sig.jump_down_pct,
+        "jump_up_pct": sig.jump_up_pct,
+        "resolution_pct": sig.resolution_pct,
+        "tau_open_s": sig.tau_open_s,
+        "tau_close_s": sig.tau_close_s,
+        "detect_pct": sig.detect_pct,
+        "noise_sd_pct": sig.noise_sd_pct,
+        "duration_s": sig.duration_s,
     }
 
 

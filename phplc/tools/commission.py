@@ -18,6 +18,9 @@ writes the file. Nothing here is fitted to one plant: every value is a rule appl
   ``CROSSOVER_FRACTION`` of the slower flow loop's ultimate frequency 2π/Pu, the lag chain the share must pass.
 * ``trim_slope_ph``: the operating setpoint, where the trim keeps its full speed (a load change is removed at the
   curve's slope there) and below which a flatter stretch of the curve slows it.
+* ``valves.*``: the compensation of each valve's play (``backlash_pct``) and resolution (``min_step_pct``) and its
+  actuator's lags, from the valve test (``phplc.tools.valve_test``), in place of the base config's (another plant's
+  valves).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from ..control.feedforward import kohlrausch_concentration
 from ..control.inner import ValveFeedforward
 from ..control.pid import tyreus_luyben
 from ..strategy_config import CharacterizerConfig, read_titration_csv
+from .valve_test import ValveSignature
 
 LoopName = Literal["acid", "base"]
 Path_ = tuple[str, ...]
@@ -307,6 +311,33 @@ def flow_loop_settings(up: UltimatePoint) -> list[Setting]:
     ]
 
 
+def valve_settings(cfg: Config, sig: ValveSignature) -> list[Setting]:
+    """The valve's compensation from its test: the play and the resolution (as ``min_step_pct``: smaller moves do
+    not move the stem) and the actuator's lags (the stem servo's, when it is turned on)."""
+    loop = sig.valve
+    comp = getattr(cfg.valves, loop)
+    spans = comp.spans_stroke
+    b, r = sig.backlash_pct(spans), sig.resolution_pct
+    what = (
+        f"valve test around {sig.test_point_pct:.1f} %: the command travelled {sig.reversal_down_pct:.3g} % down / "
+        f"{sig.reversal_up_pct:.3g} % up from a reversal before the stem moved, which then stepped "
+        f"{sig.jump_down_pct:.3g} / {sig.jump_up_pct:.3g} % (moves counted from {sig.detect_pct:.2g} %, readback "
+        f"noise sd {sig.noise_sd_pct:.2g} %)"
+    )
+    rule = "travel·(1 + b/100) = b + resolution (spans_stroke)" if spans else "travel − resolution"
+    path = ("valves", loop)
+    return [
+        Setting((*path, "backlash_pct"), _round(b, 3), f"{what} → the play = {rule}"),
+        Setting((*path, "min_step_pct"), _round(r, 2), "valve test: the resolution, the stem's step after a reversal"),
+        Setting(
+            (*path, "actuator_open_s"),
+            _round(sig.tau_open_s, 3),
+            "valve test: the stem's time to 63 % of a step up (what the stem servo, servo_s, cancels)",
+        ),
+        Setting((*path, "actuator_close_s"), _round(sig.tau_close_s, 3), "valve test: the same of a step down"),
+    ]
+
+
 def derive(
     cfg: Config,
     lab: LabCurve,
@@ -314,11 +345,13 @@ def derive(
     ultimate: Mapping[LoopName, UltimatePoint] | None,
     cells: tuple[float, float] | None,
     tank: TankFit | None = None,
+    valves: Mapping[LoopName, ValveSignature] | None = None,
 ) -> list[Setting]:
     """Every derived value of the tuned config, from the base ``cfg``, the ``lab`` curve (``titration``: its name
     as the tuned config refers to it), the relay tests (None: ``--no-relay``, the base config's flow loops) and the
-    feed cells' mean readings (acid, base) at commissioning (None: not read) and the tank test (None: not run;
-    one that says nothing, ``not tank.ok``, leaves ``strategy.model.tank_volume`` as it was). CommissionError when
+    feed cells' mean readings (acid, base) at commissioning (None: not read), the tank test (None: not run;
+    one that says nothing, ``not tank.ok``, leaves ``strategy.model.tank_volume`` as it was) and the valve tests
+    (None or a valve left out: the base config's compensation). CommissionError when
     the curve's shares over the setpoint range fall outside the share limits."""
     h, sp, curve = cfg.strategy.hybrid, cfg.setpoint, lab.curve
     out: list[Setting] = []
@@ -436,6 +469,8 @@ def derive(
                 f"crossover K/τ at {CROSSOVER_FRACTION:g}·2π/Pu, slower flow loop Pu {pu:.3g} s, {tau_why}{clipped}",
             )
         )
+    for sig in sorted((valves or {}).values(), key=lambda v: v.valve):  # acid, then base
+        out += valve_settings(cfg, sig)
     return out
 
 

@@ -1,4 +1,5 @@
-"""``phplc commission`` on the plant: read the valves, the feed cells, relay-test both flow loops, put the valves back.
+"""``phplc commission`` on the plant: read the valves, the feed cells, test the valves' play and resolution, relay-test
+both flow loops, record the tank, put the valves back.
 
 The imperative shell of the commissioning method (``phplc.tools.commission`` is its pure core). Before anything is
 written the valve commands are read back; whatever happens after (a relay test that does not oscillate, a bad
@@ -18,6 +19,7 @@ from ..engine.clock import Clock, ConfigMismatch, RealtimeClock, prepare_lockste
 from ..io.modbus import TagIO
 from .autotune import AutotuneError, AutotuneResult, AutotuneSettings, run_autotune, write_valves
 from .commission import LoopName, UltimatePoint
+from .valve_test import ValveSignature, ValveTest, ValveTestError, ValveTestSettings
 
 
 class SessionError(RuntimeError):
@@ -41,6 +43,8 @@ class RelayOptions:
     connect_wait_s: float = 5.0
     tank_test_s: float = 1200.0  # after the relay tests: the tank test's record, s (0: none)
     tank_valves: tuple[float, float] | None = None  # its valve commands (acid, base), %; None: the ones found
+    valve_test: bool = True  # before the relay tests, each valve's play and resolution (needs position readbacks)
+    valve_settings: ValveTestSettings = field(default_factory=ValveTestSettings)
 
 
 @dataclass
@@ -60,6 +64,8 @@ class SessionResult:
     relays: dict[LoopName, AutotuneResult] = field(default_factory=dict)
     restored: bool = False
     tank: TankRecord | None = None  # the tank test's record (after the relay tests)
+    valve_tests: dict[LoopName, ValveSignature] = field(default_factory=dict)
+    valve_test_note: str = ""  # why a valve was not tested (no position readback bound), or ""
 
     def ultimate(self) -> dict[LoopName, UltimatePoint]:
         return {
@@ -95,7 +101,9 @@ def run_session(
         raise SessionError("the relay tests drive both valves: needs bindings.acid_valve (or --no-relay)", usage=True)
     cell_tags = [b.acid_conductivity, b.base_conductivity]
     want_cells = cfg.strategy.feedforward.enabled and None not in cell_tags
+    positions = _position_tags(cfg) if relay and options.valve_test else {}
     reads = [b.ph, b.acid_flow, b.base_flow, *(t for t in cell_tags if t is not None and want_cells)]
+    reads += [t for t in positions.values() if t not in reads]
     io = TagIO(cfg, [cfg.tag(t) for t in reads])
     try:
         if not io.start(wait_s=options.connect_wait_s):
@@ -111,6 +119,19 @@ def run_session(
                 result.cells = _read_cells(cfg, io, found, stop)
                 say(f"feed cells: acid {result.cells[0]:.4g} mS/cm, base {result.cells[1]:.4g} mS/cm")
             if relay:
+                # The valve test first, around where the controller will run the valves: the relay tests then move
+                # the tank away from there, and the tank test has a span to fit.
+                if options.valve_test:
+                    missing = [loop for loop in ("acid", "base") if loop not in positions]
+                    if missing:
+                        result.valve_test_note = (
+                            f"no valve test on {' and '.join(missing)}: no stem position readback bound "
+                            f"(bindings.{missing[0]}_valve_position)"
+                        )
+                        say(result.valve_test_note)
+                    if positions:
+                        points = options.tank_valves or found
+                        result.valve_tests = _valve_tests(cfg, io, positions, points, options.valve_settings, stop, say)
                 for loop in ("acid", "base"):
                     result.relays[loop] = _relay(cfg, loop, found, options, stop, say)
                 if options.tank_test_s > 0.0:
@@ -206,6 +227,72 @@ def _tank_test(
         if failures:
             raise SessionError(f"tank test: output write failed ({'; '.join(failures)})")
     return rec
+
+
+def _position_tags(cfg: Config) -> dict[LoopName, str]:
+    """The valves whose stem position readback is bound (and whose command is written)."""
+    b = cfg.bindings
+    out: dict[LoopName, str] = {}
+    if b.acid_valve_position is not None and b.acid_valve is not None:
+        out["acid"] = b.acid_valve_position
+    if b.base_valve_position is not None:
+        out["base"] = b.base_valve_position
+    return out
+
+
+def _valve_tests(
+    cfg: Config,
+    io: TagIO,
+    positions: dict[LoopName, str],
+    points: tuple[float, float],
+    settings: ValveTestSettings,
+    stop: threading.Event,
+    say: Callable[[str], None],
+) -> dict[LoopName, ValveSignature]:
+    """Both valves' tests at once (each around its ``points`` command, the other valve's command held there when it
+    is not tested), every scan their stem readbacks in and their commands out, bounded by the tests' longest."""
+    b = cfg.bindings
+    index = {"acid": 0, "base": 1}
+    tests = {loop: ValveTest(loop, points[index[loop]], settings) for loop in positions}
+    say(
+        "valve test: "
+        + "; ".join(f"{loop} valve around {t.point:.1f} %" for loop, t in tests.items())
+        + " (steps, then a slow reversal each way: play, resolution, actuator lags)"
+    )
+    clock = _clock(cfg, io)
+    clock.start()
+    commands = list(points)
+    for _ in range(max(1, round(settings.max_duration_s() / cfg.scan.period_s))):
+        if stop.is_set():
+            raise SessionError("interrupted")
+        tick = clock.wait()
+        res = io.read_all()
+        for loop, test in tests.items():
+            v = res.values[positions[loop]]
+            if not res.comm_ok or not v.good:
+                raise SessionError(
+                    f"valve test: bad {loop} stem position reading ({'; '.join(res.failures) or 'quality'})"
+                )
+            try:
+                commands[index[loop]] = test.step(tick.t, v.value)
+            except ValveTestError as exc:
+                raise SessionError(str(exc)) from exc
+        failures = io.write({**b.output_values(*commands), **clock.step_outputs()})
+        clock.after_write(not failures)
+        if failures:
+            raise SessionError(f"valve test: output write failed ({'; '.join(failures)})")
+        if all(t.done for t in tests.values()):
+            break
+    else:
+        late = ", ".join(f"{loop} ({t.phase})" for loop, t in tests.items() if not t.done)
+        raise SessionError(f"valve test: not finished within {settings.max_duration_s():g} s: {late}")
+    out = {loop: t.result for loop, t in tests.items() if t.result is not None}
+    for loop, r in out.items():
+        say(
+            f"{loop} valve: play {r.backlash_pct(False):.3g} %, resolution {r.resolution_pct:.3g} %, lags "
+            f"{r.tau_open_s:.3g} s opening / {r.tau_close_s:.3g} s closing ({r.duration_s:.0f} s)"
+        )
+    return out
 
 
 def _relay(
