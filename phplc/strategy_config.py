@@ -21,7 +21,7 @@ from .adapt_config import AdaptConfig
 from .control.backlash import ValveCompensationParams, ValvesParams
 from .control.buffer import BufferEstimationParams
 from .control.curve import TitrationCurve, titration_curve
-from .control.feedforward import ConductivityCellParams, FeedforwardParams
+from .control.feedforward import ConductivityCellParams, FeedforwardParams, FeedforwardReference
 from .control.fuzzy import (
     PAPER_INPUT,
     PAPER_OUTPUT,
@@ -383,8 +383,36 @@ class FeedforwardConfig(Model):
         "cancel it (0: a static feedforward)",
     )
     lag_s: float = Field(1.0, gt=0, description="dynamic compensation: the residual lag that keeps the lead quiet, s")
+    reference_share: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="the base share the plant needs at the setpoint while the cells read reference_acid_mol_l and "
+        "reference_base_mol_l (a lab curve's, at commissioning): the share then follows the cells as the base/acid "
+        "ratio does for any chemistry, s/(1 − s) = ratio at the reference × (c1/c1_ref)/(c2/c2_ref); None: H2SO4's "
+        "stoichiometry 2·c1/(2·c1 + c2), right only for the cells' own calibration acid",
+    )
+    reference_acid_mol_l: float | None = Field(
+        None, gt=0, description="the acid cell's estimate at the reference (needed with reference_share)"
+    )
+    reference_base_mol_l: float | None = Field(
+        None, gt=0, description="the base cell's estimate at the reference (needed with reference_share)"
+    )
+
+    @model_validator(mode="after")
+    def _reference_complete(self) -> FeedforwardConfig:
+        refs = (self.reference_share, self.reference_acid_mol_l, self.reference_base_mol_l)
+        if any(r is not None for r in refs) and any(r is None for r in refs):
+            raise ValueError(
+                "reference_share, reference_acid_mol_l and reference_base_mol_l go together (the share the plant "
+                "needs and the cells' estimates when it needed it)"
+            )
+        return self
 
     def to_params(self) -> FeedforwardParams:
+        ref = None
+        if self.reference_share is not None and self.reference_acid_mol_l and self.reference_base_mol_l:
+            ref = FeedforwardReference(self.reference_share, self.reference_acid_mol_l, self.reference_base_mol_l)
         return FeedforwardParams(
             self.enabled,
             self.acid_cell.to_params(),
@@ -394,6 +422,7 @@ class FeedforwardConfig(Model):
             self.settle_s,
             self.lead_s,
             self.lag_s,
+            ref,
         )
 
 

@@ -26,6 +26,7 @@ from phplc.tools.commission import (
     UltimatePoint,
     check_tuned,
     derive,
+    feed_concentrations,
     feedforward_share,
     fit_tank_volume,
     read_lab_curve,
@@ -68,10 +69,15 @@ def test_derivation_from_curve_relays_and_cells(tmp_path: Path) -> None:
     k = CROSSOVER_FRACTION * 2 * math.pi / 35.0 * 200.0
     assert got["strategy.hybrid.proportional_gain"].value == pytest.approx(k, rel=1e-3)
     assert "Pu 35 s" in got["strategy.hybrid.proportional_gain"].why
-    # The reference share: the feedforward's from the cells read at commissioning.
+    # The reference share: the curve's at the setpoint, the feedforward's at the cells read at commissioning.
     s_ff = feedforward_share(cfg, *cells)
     assert 0.6 < s_ff < 0.7
-    assert got["strategy.hybrid.initial_base_share"].value == pytest.approx(s_ff, abs=1e-6)
+    s_sp = lab.curve.share_at(cfg.setpoint.value)
+    assert got["strategy.hybrid.initial_base_share"].value == pytest.approx(s_sp, abs=1e-6)
+    assert got["strategy.feedforward.reference_share"].value == got["strategy.hybrid.initial_base_share"].value
+    c1, c2 = feed_concentrations(cfg, *cells)
+    assert got["strategy.feedforward.reference_acid_mol_l"].value == pytest.approx(c1, rel=1e-4)
+    assert got["strategy.feedforward.reference_base_mol_l"].value == pytest.approx(c2, rel=1e-4)
     assert got["strategy.hybrid.trim_slope_ph"].value == cfg.setpoint.value
     assert got["strategy.buffer_estimation.enabled"].value is False  # refused beside a curve
     assert got["strategy.characterizer.titration"].value == "lab.csv"
@@ -293,7 +299,8 @@ def test_commission_writes_a_config_that_loads_and_runs(make_emulator: EmulatorF
     assert tuned.flow_loops.base.kp == keys["flow_loops.base.kp"]["value"]
     assert tuned.strategy.hybrid.initial_base_share == keys["strategy.hybrid.initial_base_share"]["value"]
     assert (
-        doc["cells"] is not None and "feed cells at commissioning" in keys["strategy.hybrid.initial_base_share"]["why"]
+        doc["cells"] is not None
+        and "feed cells at commissioning" in keys["strategy.feedforward.reference_share"]["why"]
     )
     check = subprocess.run(
         [sys.executable, "-m", "phplc.cli", "check-config", str(out)], cwd=ROOT, capture_output=True, text=True

@@ -8,6 +8,7 @@ import dataclasses
 import itertools
 import math
 import struct
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,7 +35,7 @@ from plant_emulator.plants.instruments import (
 from plant_emulator.plants.params import AcidConductivityMeterParams, BaseConductivityMeterParams, PlantParams
 from plant_emulator.plants.plant import Plant
 
-from .conftest import PILOT_IDEAL_TOML
+from .conftest import PILOT_IDEAL_TOML, ROOT
 
 BASE = load_config(PILOT_IDEAL_TOML).model_dump(mode="json")  # the paper's controller as published
 KINDS = ("hybrid", "fuzzy", "pid")
@@ -212,6 +213,42 @@ def test_feedforward_batch_gate_keeps_noise_out_and_lets_a_new_batch_in() -> Non
     assert moves[id(gated)] < 0.1 * moves[id(plain)]
     steps = [gated.step(kappa(0.052 * 1.05, "h2so4"), base, DT)[0] for _ in range(50)]  # a 5 % stronger batch
     assert steps[-1] == pytest.approx(0.052 * 1.05, rel=0.01)  # taken within 5 s (settle_s alone: 20 s)
+
+
+@pytest.mark.parametrize("plant", ["pilot", "acetic", "phosphate", "unbuffered"])
+def test_feedforward_with_a_reference_follows_another_batchs_curve(plant: str) -> None:
+    """With a reference (a lab curve's share at the setpoint, the cells' estimates then), a feed 20 % stronger or
+    weaker moves the share to where that batch's own lab curve puts pH 7, on every chemistry of the commissioned set
+    (the base/acid ratio scales with the acid's strength); H2SO4's stoichiometry does so only on the pilot."""
+    from phplc.tools.commission import read_lab_curve
+
+    cfg = load_config(ROOT / "config" / "emulator.toml")
+
+    def share_at_7(path: Path) -> float:
+        return read_lab_curve(path, 100.0, cfg).curve.share_at(7.0)
+
+    s_ref = share_at_7(ROOT / "docs" / "plants" / f"lab-titration-{plant}.csv")
+    # what the cells' H2SO4/NaOH calibration reads (any proportional reading will do): the pilot's feeds, or less
+    c1, c2 = (0.052, 0.052) if plant == "pilot" else (0.01, 0.1)
+    ffc = FeedforwardConfig(
+        enabled=True, filter_s=0.01, reference_share=s_ref, reference_acid_mol_l=c1, reference_base_mol_l=c2
+    )
+    for batch, factor in (("stronger", 1.2), ("weaker", 0.8)):
+        ff = Feedforward(ffc.to_params())
+        for _ in range(20):
+            _, _, share = ff.step(kappa(c1 * factor, "h2so4"), kappa(c2, "naoh"), DT)
+        truth = share_at_7(ROOT / "config" / "commissioned" / "lab" / f"{plant}-batch-{batch}.csv")
+        assert share == pytest.approx(truth, abs=1e-4)
+        formula = 2 * c1 * factor / (2 * c1 * factor + c2) - 2 * c1 / (2 * c1 + c2)  # the stoichiometry's move
+        off = abs(formula - (truth - s_ref)) / abs(truth - s_ref)
+        assert off < 0.05 if plant == "pilot" else off > 0.2
+    at_ref = Feedforward(ffc.to_params()).step(kappa(c1, "h2so4"), kappa(c2, "naoh"), DT)[2]
+    assert at_ref == pytest.approx(s_ref, rel=1e-9)
+
+
+def test_a_feedforward_reference_needs_all_three_keys() -> None:
+    with pytest.raises(ValueError, match="reference_share, reference_acid_mol_l and reference_base_mol_l go together"):
+        FeedforwardConfig(enabled=True, reference_share=0.5, reference_acid_mol_l=0.01)
 
 
 def test_strategy_uses_the_feedforward_share_and_concentrations() -> None:

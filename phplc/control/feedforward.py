@@ -1,6 +1,14 @@
 """The conductivity feedforward: the feed concentrations from the tank's two conductivity cells (Kohlrausch's law),
-and the stoichiometric base share they call for, which ``control.strategy.Strategy`` works the outer loop around
-when ``strategy.feedforward.enabled``.
+and the base share they call for, which ``control.strategy.Strategy`` works the outer loop around when
+``strategy.feedforward.enabled``.
+
+The share is H2SO4's stoichiometry from the two estimates, or, with a reference (a lab curve's share at the
+setpoint and the cells' estimates when it held), the reference's base/acid volume ratio scaled by the estimates:
+at a given pH the volume of base a volume of acid needs is proportional to the acid's strength and inversely to the
+base's, whatever the chemistry, so ρ = s/(1 − s) = ρ_ref·(c1/c1_ref)/(c2/c2_ref). The cells need only read in
+proportion to the feeds, not know their acid: on an acetic/HCl feed read through H2SO4's calibration the
+stoichiometric formula moves the share by a third of what a feed step needs (its slope s(1 − s) is taken at its
+own 0.09 instead of the plant's 0.52).
 """
 
 from __future__ import annotations
@@ -22,6 +30,21 @@ class ConductivityCellParams:
 
 
 @dataclass(frozen=True, slots=True)
+class FeedforwardReference:
+    """The share the plant needs at the setpoint, and the cells' estimates (mol/L) when it needs it."""
+
+    share: float
+    acid_mol_l: float
+    base_mol_l: float
+
+    def share_for(self, c1: float, c2: float) -> float:
+        """The share for the estimates ``c1``, ``c2``: the reference's base/acid ratio scaled by them."""
+        s = self.share
+        rho = s / (1.0 - s) * (c1 / self.acid_mol_l) * (self.base_mol_l / c2)
+        return rho / (1.0 + rho)
+
+
+@dataclass(frozen=True, slots=True)
 class FeedforwardParams:
     """``phplc.strategy_config.FeedforwardConfig.to_params``."""
 
@@ -33,6 +56,7 @@ class FeedforwardParams:
     settle_s: float
     lead_s: float
     lag_s: float
+    reference: FeedforwardReference | None = None  # None: H2SO4's stoichiometry
 
 
 def kohlrausch_concentration(cell: ConductivityCellParams, kappa: float) -> float:
@@ -58,7 +82,7 @@ def kohlrausch_concentration(cell: ConductivityCellParams, kappa: float) -> floa
 
 
 class Feedforward:
-    """Estimates feed concentrations from the tank conductivities and the stoichiometric base share.
+    """Estimates feed concentrations from the tank conductivities and the base share they call for (see the module).
 
     Each estimate is the cell's reading through Kohlrausch's law, low-passed by ``filter_s``. With
     ``step_threshold`` set, the share is computed from a held estimate instead: it jumps to the filtered one when
@@ -116,5 +140,10 @@ class Feedforward:
         c1, c2 = used[0], used[1]
         if not (math.isfinite(c1) and math.isfinite(c2)) or c1 + c2 <= 0.0 or 2.0 * c1 + c2 <= 0.0:
             return c1, c2, NAN
+        ref = cfg.reference
+        if ref is not None:
+            if c2 <= 0.0:  # no base to scale by: no share (the strategy keeps the last)
+                return c1, c2, NAN
+            return c1, c2, self._dynamics.step(ref.share_for(c1, c2), dt)
         # H2SO4 is diprotic: stoichiometry F2·C2 = 2·F1·C1 with F1 + F2 fixed.
         return c1, c2, self._dynamics.step(2.0 * c1 / (2.0 * c1 + c2), dt)

@@ -128,11 +128,15 @@ def read_lab_curve(path: Path, sample_ml: float, cfg: Config) -> LabCurve:
     return LabCurve(path, sample_ml, tuple(points), curve)
 
 
-def feedforward_share(cfg: Config, acid_kappa: float, base_kappa: float) -> float:
-    """The stoichiometric share the feedforward computes from these cell readings (its static value); NaN: none."""
+def feed_concentrations(cfg: Config, acid_kappa: float, base_kappa: float) -> tuple[float, float]:
+    """The feedforward's estimates (acid, base), mol/L, from these cell readings (its cells' calibration)."""
     ff = cfg.strategy.feedforward.to_params()
-    c1 = kohlrausch_concentration(ff.acid_cell, acid_kappa)
-    c2 = kohlrausch_concentration(ff.base_cell, base_kappa)
+    return kohlrausch_concentration(ff.acid_cell, acid_kappa), kohlrausch_concentration(ff.base_cell, base_kappa)
+
+
+def feedforward_share(cfg: Config, acid_kappa: float, base_kappa: float) -> float:
+    """The stoichiometric share the cells' H2SO4 calibration gives for these readings; NaN: none."""
+    c1, c2 = feed_concentrations(cfg, acid_kappa, base_kappa)
     if not (math.isfinite(c1) and math.isfinite(c2)) or 2.0 * c1 + c2 <= 0.0:
         return math.nan
     return 2.0 * c1 / (2.0 * c1 + c2)
@@ -390,19 +394,36 @@ def derive(
     at_sp = f"curve at the setpoint {sp.value:g}: share {s_sp:.5f}, d share/d pH {slope:.3g}"
     ff = cfg.strategy.feedforward.enabled and cells is not None
     s_ff = feedforward_share(cfg, *cells) if cells is not None else math.nan
-    if ff and cells is not None and h.share_min < s_ff < h.share_max:
+    conc = feed_concentrations(cfg, *cells) if cells is not None else (math.nan, math.nan)
+    referenced = ff and cells is not None and h.share_min < s_ff < h.share_max and min(conc) > 0.0
+    if referenced and cells is not None:
+        # The feedforward on the curve's ratio axis: at the cells' readings now, the share the curve asks at the
+        # setpoint; a feed change moves it as the base/acid ratio (phplc/control/feedforward.py).
         ref, why = (
-            s_ff,
+            _round(s_sp, 7),
             (
-                f"feedforward's stoichiometric share from the feed cells at commissioning ({cells[0]:.4g} / "
-                f"{cells[1]:.4g} mS/cm): the curve's share {s_sp:.5f} is then the one asked at the setpoint"
+                f"the curve's share at the setpoint ({at_sp}): the feedforward's reference, so it is the share asked "
+                "at zero error with the feeds as at commissioning"
             ),
         )
+        read = f"the feed cells at commissioning ({cells[0]:.4g} / {cells[1]:.4g} mS/cm)"
+        fwd = ("strategy", "feedforward")
+        out += [
+            Setting(
+                (*fwd, "reference_share"),
+                ref,
+                f"the curve's share at the setpoint with the feeds as {read} read them: a feed change then moves the "
+                "share as the base/acid ratio, s/(1 − s) ∝ c_acid/c_base, whatever the chemistry (the cells' H2SO4 "
+                f"stoichiometry would put it at {s_ff:.4g} and move it by s(1 − s) there)",
+            ),
+            Setting((*fwd, "reference_acid_mol_l"), _round(conc[0], 5), f"the acid cell's estimate from {read}"),
+            Setting((*fwd, "reference_base_mol_l"), _round(conc[1], 5), f"the base cell's estimate from {read}"),
+        ]
     else:
         ref = curve.equivalence_share
         why = "the curve's equivalence point (its steepest), the lab feeds' stoichiometric share"
     out.append(Setting(("strategy", "hybrid", "initial_base_share"), _round(ref, 7), why))
-    if cfg.strategy.feedforward.enabled and ref != s_ff:
+    if cfg.strategy.feedforward.enabled and not referenced:
         # The feedforward's share is the reference the curve is shifted from: without one it would shift the
         # curve by the whole difference between its share and the curve's equivalence point.
         read = "not read" if cells is None else f"{cells[0]:.4g} / {cells[1]:.4g} mS/cm give a share {s_ff:.4g}"

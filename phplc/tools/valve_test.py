@@ -2,8 +2,9 @@
 from its stem position readback.
 
 The tuned config's valve compensation (``[valves.*]``: ``backlash_pct``, ``min_step_pct``) is otherwise the base
-config's, that is someone else's valves: measured on the commissioned set, a valve with 5 % play compensated as
-2.5 % holds the hour of feed steps within ±0.2 90.5 % of the time against 93.1 % compensated as measured. The test
+config's, that is someone else's valves: the commissioned pilot on valves with 5 % play holds the hour of feed steps
+within ±0.2 90.9 % of the time compensated as 2.5 %, 93.0 % as measured (bench/studies/pilot-worn-valves-soak.toml);
+on valves with less play the wrong compensation costs travel (docs/commissioning.md, "The valve test"). The test
 follows the step and reversal tests of ANSI/ISA-75.25.01 and McMillan's reading of them (backlash shows as lost
 motion on a reversal, stiction as a resolution limit: the stem steps by the resolution): around a test point the
 command is
@@ -42,7 +43,7 @@ class ValveTestSettings:
     approach_pct: float = 8.0  # the steps around the test point; must exceed play + resolution
     ramp_pct_s: float = 0.01  # the reversals' ramp rate
     max_reversal_pct: float = 12.0  # a reversal that has not moved the stem by then: the test fails
-    settle_window_s: float = 10.0  # settled: the stem moved less than the tolerance over this window
+    settle_window_s: float = 10.0  # settling is judged on a least-squares line over this window
     settle_tol_pct: float = 0.002  # what may be left of the lag (|slope|·τ), or
     settle_rel: float = 0.01  # this share of the phase's move (the fitted level takes out the rest)
     settle_max_s: float = 900.0  # each settling, at most
