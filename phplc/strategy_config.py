@@ -387,26 +387,18 @@ class FeedforwardConfig(Model):
         None,
         gt=0,
         lt=1,
-        description="the base share the plant needs at the setpoint while the cells read reference_acid_mol_l and "
+        description="the share the plant needs at the setpoint while the cells read reference_acid_mol_l and "
         "reference_base_mol_l (a lab curve's, at commissioning): the share then follows the cells as the base/acid "
-        "ratio does for any chemistry, s/(1 − s) = ratio at the reference × (c1/c1_ref)/(c2/c2_ref); None: H2SO4's "
-        "stoichiometry 2·c1/(2·c1 + c2), right only for the cells' own calibration acid",
+        "ratio does for any acid, s/(1 − s) ∝ c1/c2; None: H2SO4's stoichiometry 2·c1/(2·c1 + c2)",
     )
-    reference_acid_mol_l: float | None = Field(
-        None, gt=0, description="the acid cell's estimate at the reference (needed with reference_share)"
-    )
-    reference_base_mol_l: float | None = Field(
-        None, gt=0, description="the base cell's estimate at the reference (needed with reference_share)"
-    )
+    reference_acid_mol_l: float | None = Field(None, gt=0, description="the acid cell's estimate at the reference")
+    reference_base_mol_l: float | None = Field(None, gt=0, description="the base cell's estimate at the reference")
 
     @model_validator(mode="after")
     def _reference_complete(self) -> FeedforwardConfig:
         refs = (self.reference_share, self.reference_acid_mol_l, self.reference_base_mol_l)
-        if any(r is not None for r in refs) and any(r is None for r in refs):
-            raise ValueError(
-                "reference_share, reference_acid_mol_l and reference_base_mol_l go together (the share the plant "
-                "needs and the cells' estimates when it needed it)"
-            )
+        if None in refs and any(r is not None for r in refs):
+            raise ValueError("reference_share, reference_acid_mol_l and reference_base_mol_l go together")
         return self
 
     def to_params(self) -> FeedforwardParams:

@@ -336,9 +336,10 @@ def valve_settings(cfg: Config, sig: ValveSignature) -> list[Setting]:
         Setting(
             (*path, "actuator_open_s"),
             _round(sig.tau_open_s, 3),
-            "valve test: the stem's time to 63 % of a step up (what the stem servo, servo_s, cancels)",
+            "valve test: the lag of a first-order fit to the stem's step up, from a tenth of its move on (what the "
+            "stem servo, servo_s, cancels)",
         ),
-        Setting((*path, "actuator_close_s"), _round(sig.tau_close_s, 3), "valve test: the same of a step down"),
+        Setting((*path, "actuator_close_s"), _round(sig.tau_close_s, 3), "valve test: the same, its step down"),
     ]
 
 

@@ -289,7 +289,8 @@ def _valve_tests(
     out = {loop: t.result for loop, t in tests.items() if t.result is not None}
     for loop, r in out.items():
         say(
-            f"{loop} valve: play {r.backlash_pct(False):.3g} %, resolution {r.resolution_pct:.3g} %, lags "
+            f"{loop} valve: play {r.backlash_pct(getattr(cfg.valves, loop).spans_stroke):.3g} %, resolution "
+            f"{r.resolution_pct:.3g} %, lags "
             f"{r.tau_open_s:.3g} s opening / {r.tau_close_s:.3g} s closing ({r.duration_s:.0f} s)"
         )
     return out
