@@ -175,14 +175,14 @@ class ValveTest:
                         f"(phase {ph}; it moved {moved:.3g} % over the last {s.settle_window_s:g} s)"
                     )
                 return self.command
-            self._settled_in(ph, t, position)
+            self._settled_in(ph, t)
         else:
-            self._ramp(ph, t, position)
+            self._ramp(ph, t)
         return self.command
 
     # -- phases ---------------------------------------------------------------------------------------------------
 
-    def _settled_in(self, ph: Phase, t: float, y: float) -> None:
+    def _settled_in(self, ph: Phase, t: float) -> None:
         s = self.s
         level = self._fit()[0]
         if ph == "above":
@@ -231,7 +231,7 @@ class ValveTest:
         self._jumps.append(abs(self._target(direction) - self._y_before))
         self._travel.append(max(abs(self._c_detect - self._c_rev) - 0.5 * self._window * s.ramp_pct_s, 0.0))
 
-    def _ramp(self, ph: Phase, t: float, y: float) -> None:
+    def _ramp(self, ph: Phase, t: float) -> None:
         s = self.s
         sign = -1.0 if ph == "ramp_down" else 1.0
         r = self._recent
