@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -40,6 +40,7 @@ from ..control.feedforward import kohlrausch_concentration
 from ..control.inner import ValveFeedforward
 from ..control.pid import tyreus_luyben
 from ..strategy_config import CharacterizerConfig, read_titration_csv
+from .minimize import golden_section
 from .valve_test import ValveSignature
 
 LoopName = Literal["acid", "base"]
@@ -233,13 +234,13 @@ def fit_tank_volume(
     def residual(volume: float) -> tuple[float, float, float]:
         """(sum of squares, s(0), g) for this volume, at the best g."""
         phi, r = response(volume)
-        log_g = _golden(lambda x: misfit(phi, r, x)[0], *RATIO_FACTOR_LOG_BOUNDS, 40)
+        log_g = golden_section(lambda x: misfit(phi, r, x)[0], *RATIO_FACTOR_LOG_BOUNDS, 40)
         ss, s0 = misfit(phi, r, log_g)
         return ss, s0, math.exp(log_g)
 
     to_v = mean_q / flow_time_unit_s  # V = τ·F
     bounds = (math.log(TANK_TIME_BOUNDS_S[0] * to_v), math.log(TANK_TIME_BOUNDS_S[1] * to_v))
-    volume = math.exp(_golden(lambda x: residual(math.exp(x))[0], *bounds, 60))
+    volume = math.exp(golden_section(lambda x: residual(math.exp(x))[0], *bounds, 60))
     ss, s0, g = residual(volume)
     h = 0.05  # the curvature of the misfit in V: its standard error, readings thinned to one per CORRELATION_S
     curv = (residual(volume * (1 + h))[0] + residual(volume * (1 - h))[0] - 2.0 * ss) / (h * volume) ** 2
@@ -248,23 +249,6 @@ def fit_tank_volume(
     at_bound = min(abs(math.log(volume) - x) for x in bounds) < 1e-3
     span = float(y.max() - y.min())
     return TankFit(math.nan if at_bound else volume, s0, math.sqrt(ss / len(use)), len(use), span, rel_error, g)
-
-
-def _golden(f: Callable[[float], float], a: float, b: float, iterations: int) -> float:
-    """The minimizer of a unimodal ``f`` on [a, b] by golden-section search."""
-    k = (math.sqrt(5.0) - 1.0) / 2.0
-    c, d = b - k * (b - a), a + k * (b - a)
-    fc, fd = f(c), f(d)
-    for _ in range(iterations):
-        if fc < fd:
-            b, d, fd = d, c, fc
-            c = b - k * (b - a)
-            fc = f(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + k * (b - a)
-            fd = f(d)
-    return 0.5 * (a + b)
 
 
 def tank_test_commands(cfg: Config, curve: TitrationCurve) -> tuple[float, float]:

@@ -33,6 +33,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
+from .minimize import golden_section
+
 Phase = Literal["above", "below", "rise", "ramp_down", "settle_down", "ramp_up", "settle_up", "done"]
 
 
@@ -292,20 +294,7 @@ class ValveTest:
         pts = [(t, y) for t, y in self._trace if abs(y - y0) >= 0.1 * abs(level - y0)]
         if len(pts) < 5:
             return math.nan, level
-        a, b = math.log(0.1), math.log(3600.0)
-        k = (math.sqrt(5.0) - 1.0) / 2.0
-        c, d = b - k * (b - a), a + k * (b - a)
-        fc, fd = _exp_fit(pts, math.exp(c))[1], _exp_fit(pts, math.exp(d))[1]
-        for _ in range(50):
-            if fc < fd:
-                b, d, fd = d, c, fc
-                c = b - k * (b - a)
-                fc = _exp_fit(pts, math.exp(c))[1]
-            else:
-                a, c, fc = c, d, fd
-                d = a + k * (b - a)
-                fd = _exp_fit(pts, math.exp(d))[1]
-        tau = math.exp(0.5 * (a + b))
+        tau = math.exp(golden_section(lambda x: _exp_fit(pts, math.exp(x))[1], math.log(0.1), math.log(3600.0), 50))
         return tau, _exp_fit(pts, tau)[0]
 
     @staticmethod
